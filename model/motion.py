@@ -1,0 +1,50 @@
+"""The in-memory motion type every reader produces and every consumer takes."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from . import skeleton
+
+Tensor = torch.Tensor
+
+
+@dataclass
+class Motion:
+    """SMPL 22-joint motion in metres, AMASS world frame (Z-up, right-handed).
+
+    local_rot: (N, 22, 3, 3) local joint rotations (joint 0 = root orientation in the world).
+    trans: (N, 3) root translation with SMPL semantics (pelvis = rest[0] + trans).
+    """
+
+    local_rot: Tensor
+    trans: Tensor
+    fps: float
+    gender: str = "male"
+    betas: Tensor | None = None
+    source: str = ""
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        n = self.local_rot.shape[0]
+        if self.local_rot.shape[1:] != (skeleton.NUM_JOINTS, 3, 3):
+            raise ValueError(f"{self.source or 'motion'}: local_rot must be (N, 22, 3, 3), got {tuple(self.local_rot.shape)}")
+        if self.trans.shape != (n, 3):
+            raise ValueError(f"{self.source or 'motion'}: trans must be ({n}, 3), got {tuple(self.trans.shape)}")
+        if self.fps <= 0:
+            raise ValueError(f"{self.source or 'motion'}: fps must be positive, got {self.fps}")
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.local_rot.shape[0])
+
+    @property
+    def duration(self) -> float:
+        return (self.num_frames - 1) / self.fps
+
+    def global_joints(self, rest: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """(N, 22, 3) positions and (N, 22, 3, 3) global rotations by forward kinematics."""
+        if rest is None:
+            rest = skeleton.rest_joints(self.gender if self.gender in skeleton.GENDERS else "male")
+        return skeleton.forward_kinematics(self.local_rot, self.trans, rest)
