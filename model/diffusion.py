@@ -1,0 +1,88 @@
+"""Gaussian diffusion over normalised 6D poses: cosine schedule, x0-prediction, respaced sampling.
+
+Training draws t uniformly from the 1000-step schedule and regresses x0 (MSE). Sampling uses K of
+those steps (K = 5 gives timesteps 800, 600, 400, 200, 0) as ancestral DDPM on the respaced schedule,
+or deterministic DDIM (eta = 0). Randomness comes only from the generators passed in, so a run is
+reproducible from its seed.
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import torch
+
+Tensor = torch.Tensor
+Denoiser = Callable[[Tensor, Tensor, Tensor], Tensor]  # (x_t, t, sparse) -> x0
+
+NUM_TIMESTEPS = 1000
+
+
+def cosine_alphas_cumprod(num_steps: int = NUM_TIMESTEPS, s: float = 0.008, max_beta: float = 0.999) -> Tensor:
+    """alpha-bar_t of Nichol & Dhariwal's cosine schedule, through betas clipped at max_beta (float64)."""
+    f = lambda t: math.cos((t / num_steps + s) / (1 + s) * math.pi / 2) ** 2  # noqa: E731
+    betas = torch.tensor([min(1 - f(i + 1) / f(i), max_beta) for i in range(num_steps)], dtype=torch.float64)
+    return torch.cumprod(1 - betas, dim=0)
+
+
+def respaced_timesteps(k: int, num_steps: int = NUM_TIMESTEPS) -> list[int]:
+    """K evenly spaced timesteps, descending, ending at 0: k=5 -> [800, 600, 400, 200, 0]."""
+    if not 1 <= k <= num_steps:
+        raise ValueError(f"sampling steps must be in 1..{num_steps}, got {k}")
+    return sorted({round(i * num_steps / k) for i in range(k)}, reverse=True)
+
+
+class Diffusion:
+    def __init__(self, num_steps: int = NUM_TIMESTEPS):
+        self.num_steps = num_steps
+        self.alphas_cumprod = cosine_alphas_cumprod(num_steps)
+
+    # ------------------------------------------------------------------ training
+    def q_sample(self, x0: Tensor, t: Tensor, noise: Tensor) -> Tensor:
+        ab = self.alphas_cumprod.to(x0.device)[t].to(x0.dtype).view(-1, *([1] * (x0.dim() - 1)))
+        return ab.sqrt() * x0 + (1 - ab).sqrt() * noise
+
+    def training_loss(self, model: Denoiser, x0: Tensor, sparse: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """MSE between the model's x0 prediction and x0, at uniformly drawn timesteps."""
+        b = x0.shape[0]
+        t = torch.randint(0, self.num_steps, (b,), generator=generator, device="cpu").to(x0.device)
+        noise = torch.randn(x0.shape, generator=generator, device="cpu", dtype=x0.dtype).to(x0.device)
+        pred = model(self.q_sample(x0, t, noise), t, sparse)
+        return torch.mean((pred - x0) ** 2)
+
+    # ------------------------------------------------------------------ sampling
+    @torch.no_grad()
+    def sample(self, model: Denoiser, sparse: Tensor, pose_dim: int, steps: int = 5, sampler: str = "ddpm",
+               noise: Tensor | None = None, generator: torch.Generator | None = None) -> Tensor:
+        """Draw x0 for each window of ``sparse`` (B, T, 54) -> (B, T, pose_dim).
+
+        ``noise`` (steps, B, T, pose_dim), if given, supplies the initial sample and the ancestral
+        noise of every step (so each window's randomness can be fixed independently of batching).
+        """
+        if sampler not in ("ddpm", "ddim"):
+            raise ValueError(f"sampler must be 'ddpm' or 'ddim', got {sampler!r}")
+        ts = respaced_timesteps(steps, self.num_steps)
+        b, T = sparse.shape[:2]
+        shape = (b, T, pose_dim)
+        if noise is None:
+            noise = torch.randn((len(ts),) + shape, generator=generator, dtype=sparse.dtype, device="cpu")
+        noise = noise.to(sparse.device, sparse.dtype)
+        ab_all = self.alphas_cumprod
+        x = noise[0]
+        x0 = x
+        for i, t in enumerate(ts):
+            tt = torch.full((b,), t, dtype=torch.long, device=sparse.device)
+            x0 = model(x, tt, sparse)
+            if i == len(ts) - 1:
+                break
+            ab, ab_prev = float(ab_all[t]), float(ab_all[ts[i + 1]])
+            if sampler == "ddim":
+                eps = (x - math.sqrt(ab) * x0) / math.sqrt(1 - ab)
+                x = math.sqrt(ab_prev) * x0 + math.sqrt(1 - ab_prev) * eps
+            else:  # posterior q(x_prev | x_t, x0) of the respaced chain
+                beta = 1 - ab / ab_prev
+                c0 = math.sqrt(ab_prev) * beta / (1 - ab)
+                ct = math.sqrt(1 - beta) * (1 - ab_prev) / (1 - ab)
+                var = beta * (1 - ab_prev) / (1 - ab)
+                x = c0 * x0 + ct * x + math.sqrt(var) * noise[i + 1]
+        return x0

@@ -1,0 +1,332 @@
+"""The MMD denoiser (Motion Mamba Diffusion) and the AGRoL-style MLP denoiser.
+
+Read top to bottom: Mamba layer -> Temporal/Spatial Mamba Modules -> Motion Mamba Block -> stages of
+the U-shape -> the denoiser. Every denoiser maps (noisy pose x_t, timestep t, sparse signal) -> x0.
+
+Shapes: B batch, T frames in the window, D latent width of the stage, E = 2D Mamba inner width,
+N = 16 SSM state size, G = number of scan directions (2 = bidirectional, 1 = forward only).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .features import POSE_DIM, SPARSE_DIM
+from .scan import selective_scan
+
+Tensor = torch.Tensor
+
+
+@dataclass
+class ModelConfig:
+    """Architecture switches; defaults are the paper's best MMD model."""
+
+    arch: str = "mmd"                      # "mmd" | "mlp"
+    latent: int = 128                      # D
+    window: int = 96                       # T
+    blocks: list[int] = field(default_factory=lambda: [4, 2, 2, 2, 4])  # [E1, E2, M, D1, D2] MMBs
+    bidirectional: bool = True             # False: forward-only TMM/SMM (ablation)
+    spatial: bool = True                   # False: no SMM (ablation)
+    d_state: int = 16
+    expand: int = 2
+    d_conv: int = 4
+    mlp_layers: int = 1                    # feature-mapping MLP blocks before the U-shape
+    steps: int = 5                         # sampling steps
+    scan_path: str = "auto"
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        known = {k: v for k, v in d.items() if k in cls.__dataclass_fields__}
+        return cls(**known)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def agrol_config(**overrides) -> ModelConfig:
+    """The AGRoL MLP baseline: 12 blocks, latent 512, window 196."""
+    base = dict(arch="mlp", latent=512, window=196, blocks=[12], mlp_layers=12)
+    base.update(overrides)
+    return ModelConfig(**base)
+
+
+# ----------------------------------------------------------------------------- building pieces
+
+class RMSNorm(nn.Module):
+    """RMSNorm with one weight vector per scan direction: x (G, ..., d)."""
+
+    def __init__(self, groups: int, dim: int, eps: float = 1e-5):
+        super().__init__()
+        self.eps = eps
+        self.weight = nn.Parameter(torch.ones(groups, dim))
+
+    def forward(self, x: Tensor) -> Tensor:
+        w = self.weight.view(self.weight.shape[0], *([1] * (x.dim() - 2)), -1)
+        return x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + self.eps) * w
+
+
+class GroupedLinear(nn.Module):
+    """G independent linear maps applied as one batched matmul: (G, ..., i) -> (G, ..., o)."""
+
+    def __init__(self, groups: int, fan_in: int, fan_out: int, bias: bool = True):
+        super().__init__()
+        bound = 1.0 / math.sqrt(fan_in)
+        self.weight = nn.Parameter(torch.empty(groups, fan_in, fan_out).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(groups, 1, fan_out).uniform_(-bound, bound)) if bias else None
+
+    def forward(self, x: Tensor) -> Tensor:
+        shape = x.shape
+        x2 = x.reshape(shape[0], -1, shape[-1])
+        y = torch.baddbmm(self.bias, x2, self.weight) if self.bias is not None else torch.bmm(x2, self.weight)
+        return y.reshape(*shape[:-1], y.shape[-1])
+
+
+class MambaLayer(nn.Module):
+    """G Mamba (S6) mixers of Gu & Dao run side by side, one per scan direction.
+
+    Per direction: in_proj -> (x, z); depthwise causal conv1d(k=4) + SiLU on x; x_proj -> (dt, B, C);
+    delta = softplus(dt_proj(dt)); selective scan with A = -exp(A_log) and skip D; y * SiLU(z); out_proj.
+    Direction g > 0 sees the sequence time-flipped and its output is flipped back.
+    """
+
+    def __init__(self, d_model: int, groups: int, d_state: int = 16, expand: int = 2, d_conv: int = 4,
+                 scan_path: str = "auto"):
+        super().__init__()
+        self.G, self.d_model, self.N = groups, d_model, d_state
+        self.E = expand * d_model
+        self.R = math.ceil(d_model / 16)
+        self.scan_path = scan_path
+        E, R, N, G = self.E, self.R, self.N, groups
+        self.in_proj = GroupedLinear(G, d_model, 2 * E, bias=False)
+        self.conv_weight = nn.Parameter(torch.empty(G * E, 1, d_conv).uniform_(-1 / math.sqrt(d_conv), 1 / math.sqrt(d_conv)))
+        self.conv_bias = nn.Parameter(torch.empty(G * E).uniform_(-1 / math.sqrt(d_conv), 1 / math.sqrt(d_conv)))
+        self.x_proj = GroupedLinear(G, E, R + 2 * N, bias=False)
+        self.dt_proj = GroupedLinear(G, R, E, bias=True)
+        with torch.no_grad():  # standard Mamba init: dt in [1e-3, 1e-1] log-uniformly
+            self.dt_proj.weight.uniform_(-R ** -0.5, R ** -0.5)
+            dt = torch.exp(torch.rand(G, 1, E) * (math.log(0.1) - math.log(1e-3)) + math.log(1e-3)).clamp_min(1e-4)
+            self.dt_proj.bias.copy_(dt + torch.log(-torch.expm1(-dt)))
+        self.A_log = nn.Parameter(torch.log(torch.arange(1, N + 1, dtype=torch.float32)).repeat(G, E, 1))
+        self.D = nn.Parameter(torch.ones(G, E))
+        self.out_proj = GroupedLinear(G, E, d_model, bias=False)
+
+    def forward(self, u: Tensor) -> Tensor:
+        """u: (G, B, L, d_model), already flipped for g > 0 -> (G, B, L, d_model)."""
+        G, B, L, _ = u.shape
+        E, N, R = self.E, self.N, self.R
+        xz = self.in_proj(u)                                        # (G, B, L, 2E)
+        x, z = xz[..., :E], xz[..., E:]
+        x = x.permute(1, 0, 3, 2).reshape(B, G * E, L)              # depthwise causal conv over time
+        x = F.conv1d(F.pad(x, (self.conv_weight.shape[-1] - 1, 0)), self.conv_weight, self.conv_bias, groups=G * E)
+        x = F.silu(x).reshape(B, G, E, L).permute(1, 0, 3, 2)       # (G, B, L, E)
+        dbc = self.x_proj(x)                                        # (G, B, L, R + 2N)
+        delta = F.softplus(self.dt_proj(dbc[..., :R]))              # (G, B, L, E)
+        Bm, Cm = dbc[..., R:R + N], dbc[..., R + N:]
+        A = -torch.exp(self.A_log)                                  # (G, E, N)
+        y = selective_scan(
+            x.reshape(G * B, L, E), delta.reshape(G * B, L, E),
+            A.unsqueeze(1).expand(G, B, E, N).reshape(G * B, E, N),
+            Bm.reshape(G * B, L, N), Cm.reshape(G * B, L, N),
+            self.D.unsqueeze(1).expand(G, B, E).reshape(G * B, E), path=self.scan_path,
+        ).reshape(G, B, L, E)
+        return self.out_proj(y * F.silu(z))
+
+
+class MambaModule(nn.Module):
+    """A (bi)directional Mamba residual block over axis 1 of (B, L, d): Algorithm 1 of the paper.
+
+    Each direction adds the timestep embedding, adds into the residual stream, pre-norms and mixes;
+    the directions' outputs and residual streams are summed.
+    """
+
+    def __init__(self, d_model: int, emb_dim: int, groups: int, cfg: ModelConfig):
+        super().__init__()
+        self.G = groups
+        self.emb_fc = GroupedLinear(groups, emb_dim, d_model)
+        self.norm = RMSNorm(groups, d_model)
+        self.mixer = MambaLayer(d_model, groups, cfg.d_state, cfg.expand, cfg.d_conv, cfg.scan_path)
+
+    def forward(self, h: Tensor, r: Tensor | None, emb: Tensor) -> tuple[Tensor, Tensor]:
+        """h, r: (B, L, d); emb: (B, 1, emb_dim) -> new (h, r)."""
+        e = self.emb_fc(F.silu(emb).unsqueeze(0).expand(self.G, *emb.shape))  # (G, B, 1, d)
+        hg = h.unsqueeze(0) + e                                               # (G, B, L, d)
+        rg = hg if r is None else r.unsqueeze(0) + hg
+        x = self.norm(rg)
+        if self.G == 2:
+            x = torch.stack([x[0], x[1].flip(1)])
+        y = self.mixer(x)
+        if self.G == 2:
+            return y[0] + y[1].flip(1), rg[0] + rg[1]
+        return y[0], rg[0]
+
+
+class MotionMambaBlock(nn.Module):
+    """MMB: Temporal Mamba Module (scan over frames) then Spatial Mamba Module (scan over channels)."""
+
+    def __init__(self, d_model: int, frames: int, emb_dim: int, cfg: ModelConfig):
+        super().__init__()
+        groups = 2 if cfg.bidirectional else 1
+        self.temporal = MambaModule(d_model, emb_dim, groups, cfg)                      # TemporalMamba
+        self.spatial = MambaModule(frames, emb_dim, groups, cfg) if cfg.spatial else None  # SpatialMamba
+
+    def forward(self, h: Tensor, r: Tensor | None, emb: Tensor) -> tuple[Tensor, Tensor]:
+        h, r = self.temporal(h, r, emb)                       # tokens = frames    (B, T, D)
+        if self.spatial is not None:                          # tokens = channels  (B, D, T)
+            h, r = self.spatial(h.transpose(1, 2), r.transpose(1, 2), emb)
+            h, r = h.transpose(1, 2), r.transpose(1, 2)
+        return h, r
+
+
+class MambaStage(nn.Module):
+    """A stack of MMBs at one resolution of the U-shape, closed by a norm of the residual stream."""
+
+    def __init__(self, depth: int, d_model: int, frames: int, emb_dim: int, cfg: ModelConfig):
+        super().__init__()
+        self.blocks = nn.ModuleList(MotionMambaBlock(d_model, frames, emb_dim, cfg) for _ in range(depth))
+        self.norm = nn.LayerNorm(d_model)
+
+    def forward(self, x: Tensor, emb: Tensor) -> Tensor:
+        h, r = x, None
+        for block in self.blocks:
+            h, r = block(h, r, emb)
+        return self.norm(h if r is None else r + h)
+
+
+def stage_mlp(fan_in: int, fan_out: int) -> nn.Sequential:
+    """The MLP at each change of stage (after pooling / upsampling)."""
+    return nn.Sequential(nn.Linear(fan_in, fan_out), nn.LayerNorm(fan_out), nn.SiLU(), nn.Linear(fan_out, fan_out))
+
+
+class MLPBlock(nn.Module):
+    """AGRoL's MLP block: timestep embedding in, frame-mixing 1x1 conv over time, channel linear."""
+
+    def __init__(self, dim: int, frames: int, fan_in: int | None = None):
+        super().__init__()
+        self.concat = nn.Linear(fan_in, dim) if fan_in and fan_in != dim else nn.Identity()
+        self.emb_fc = nn.Linear(dim, dim)
+        self.frame_mix = nn.Conv1d(frames, frames, 1)
+        self.channel = nn.Linear(dim, dim)
+        self.norm0, self.norm1 = nn.LayerNorm(dim), nn.LayerNorm(dim)
+
+    def forward(self, x: Tensor, emb: Tensor) -> Tensor:
+        x = self.concat(x) + self.emb_fc(F.silu(emb))        # (B, T, dim)
+        x = x + F.silu(self.frame_mix(self.norm0(x)))
+        return x + F.silu(self.channel(self.norm1(x)))
+
+
+def timestep_embedding(t: Tensor, dim: int) -> Tensor:
+    """Sinusoidal embedding of integer timesteps: (B,) -> (B, 1, dim)."""
+    half = torch.arange(0, dim, 2, dtype=torch.float32, device=t.device)
+    freq = torch.exp(-math.log(10000.0) * half / dim)
+    ang = t.float().unsqueeze(-1) * freq
+    emb = torch.stack([torch.sin(ang), torch.cos(ang)], dim=-1).flatten(-2)
+    return emb.unsqueeze(1)
+
+
+# ----------------------------------------------------------------------------- denoisers
+
+class MMDDenoiser(nn.Module):
+    """Feature mapping -> U-shape over time of Motion Mamba stages -> 6D pose (x0-prediction)."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        if cfg.window % 4:
+            raise ValueError(f"window must be divisible by 4 for the U-shape, got {cfg.window}")
+        if len(cfg.blocks) != 5:
+            raise ValueError(f"blocks must list [E1, E2, M, D1, D2], got {cfg.blocks}")
+        self.cfg = cfg
+        D, T = cfg.latent, cfg.window
+        e1, e2, m, d1, d2 = cfg.blocks
+        self.pose_in = nn.Linear(POSE_DIM, D)
+        self.sparse_in = nn.Linear(SPARSE_DIM, D)
+        self.mapping = nn.ModuleList(MLPBlock(D, T, 2 * D if i == 0 else None) for i in range(cfg.mlp_layers))
+        self.enc1 = MambaStage(e1, D, T, D, cfg)                       # (B, T, D)
+        self.down1 = stage_mlp(D, 2 * D)
+        self.enc2 = MambaStage(e2, 2 * D, T // 2, D, cfg)              # (B, T/2, 2D)
+        self.down2 = stage_mlp(2 * D, 4 * D)
+        self.mid = MambaStage(m, 4 * D, T // 4, D, cfg)                # (B, T/4, 4D)
+        self.up2 = nn.ConvTranspose1d(4 * D, 4 * D, 2, 2)
+        self.up2_mlp = stage_mlp(6 * D, 2 * D)
+        self.dec1 = MambaStage(d1, 2 * D, T // 2, D, cfg)              # (B, T/2, 2D)
+        self.up1 = nn.ConvTranspose1d(2 * D, 2 * D, 2, 2)
+        self.up1_mlp = stage_mlp(3 * D, D)
+        self.dec2 = MambaStage(d2, D, T, D, cfg)                       # (B, T, D)
+        self.pose_out = nn.Linear(D, POSE_DIM)
+
+    def forward(self, x_t: Tensor, t: Tensor, sparse: Tensor) -> Tensor:
+        """x_t (B, T, 132), t (B,), sparse (B, T, 54) -> predicted x0 (B, T, 132)."""
+        emb = timestep_embedding(t, self.cfg.latent)
+        h = torch.cat([self.sparse_in(sparse), self.pose_in(x_t)], dim=-1)
+        for blk in self.mapping:
+            h = blk(h, emb)
+        s1 = self.enc1(h, emb)
+        s2 = self.enc2(self.down1(_pool(s1)), emb)
+        h = self.mid(self.down2(_pool(s2)), emb)
+        h = self.dec1(self.up2_mlp(torch.cat([_up(self.up2, h), s2], -1)), emb)
+        h = self.dec2(self.up1_mlp(torch.cat([_up(self.up1, h), s1], -1)), emb)
+        return self.pose_out(h)
+
+
+def _pool(x: Tensor) -> Tensor:
+    return F.max_pool1d(x.transpose(1, 2), 2).transpose(1, 2)
+
+
+def _up(conv: nn.ConvTranspose1d, x: Tensor) -> Tensor:
+    return conv(x.transpose(1, 2)).transpose(1, 2)
+
+
+class MLPDenoiser(nn.Module):
+    """AGRoL's denoiser: the same interface with 12 MLP blocks at latent 512."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        D, T = cfg.latent, cfg.window
+        self.pose_in = nn.Linear(POSE_DIM, D)
+        self.sparse_in = nn.Linear(SPARSE_DIM, D)
+        self.blocks = nn.ModuleList(MLPBlock(D, T, 2 * D if i == 0 else None) for i in range(cfg.mlp_layers))
+        self.pose_out = nn.Linear(D, POSE_DIM)
+
+    def forward(self, x_t: Tensor, t: Tensor, sparse: Tensor) -> Tensor:
+        emb = timestep_embedding(t, self.cfg.latent)
+        h = torch.cat([self.sparse_in(sparse), self.pose_in(x_t)], dim=-1)
+        for blk in self.blocks:
+            h = blk(h, emb)
+        return self.pose_out(h)
+
+
+def build_denoiser(cfg: ModelConfig) -> nn.Module:
+    if cfg.arch == "mmd":
+        return MMDDenoiser(cfg)
+    if cfg.arch == "mlp":
+        return MLPDenoiser(cfg)
+    raise ValueError(f"unknown architecture {cfg.arch!r} (expected 'mmd' or 'mlp')")
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+# Named configurations: the paper's ablations (Tables 4-6) are switches on the default.
+CONFIGS: dict[str, dict] = {
+    "mmd": {},
+    "mmd_small": dict(latent=64, blocks=[2, 1, 1, 1, 2]),
+    "mmd_tiny": dict(latent=16, window=16, blocks=[1, 1, 1, 1, 1]),
+    "mmd_forward_tmm": dict(bidirectional=False),
+    "mmd_no_smm": dict(spatial=False),
+    "mmd_blocks_22222": dict(blocks=[2, 2, 2, 2, 2]),
+    "mmd_blocks_44444": dict(blocks=[4, 4, 4, 4, 4]),
+    **{f"mmd_window{w}": dict(window=w) for w in (64, 96, 144, 196, 256)},
+    "agrol": agrol_config().to_dict(),
+    "agrol_small": agrol_config(latent=256, mlp_layers=6, window=96).to_dict(),
+}
+
+
+def named_config(name: str, **overrides) -> ModelConfig:
+    if name not in CONFIGS:
+        raise ValueError(f"unknown config {name!r}; known: {', '.join(CONFIGS)}")
+    return ModelConfig.from_dict({**CONFIGS[name], **overrides})
