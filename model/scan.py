@@ -38,6 +38,10 @@ def selective_scan(x: Tensor, delta: Tensor, A: Tensor, Bm: Tensor, Cm: Tensor, 
     if path == "auto":
         path = "cuda" if (x.is_cuda and mamba_ssm_available()) else "fast"
     if path == "fast":
+        if x.device.type == "cpu" and x.dtype != torch.float32:  # bf16 autocast: the scan itself stays fp32
+            y = selective_scan(*(t.float() for t in (x, delta, A, Bm, Cm)), D=None if D is None else D.float(),
+                               path="fast")
+            return y.to(x.dtype)
         path = "kernel" if scan_cpu.usable_for(x, A) else "torch"
     if path == "kernel":
         y = scan_cpu.KernelScan.apply(x, delta, _per_sample(A, x.shape[0]), Bm, Cm)

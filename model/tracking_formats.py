@@ -1,0 +1,970 @@
+"""Readers and writers for VR tracking files, in the file's own axes, units and time base.
+
+Pure Python + numpy (no torch): importing this must work inside Blender without torch.
+model/tracking.py turns what these readers return into a ``Tracking`` (conventions, units, offsets,
+resampling); the writers here take arrays that model/tracking.py has already converted back.
+
+Readers return a ``RawRecording``: per device (``head``, ``left``, ``right``) the sample times, positions
+and scalar-first (w, x, y, z) quaternions exactly as written in the file, plus explicit validity flags
+and the file line of each sample (for error messages). Supported:
+
+- CSV/TSV (delimiter sniffed): *wide* (one row per frame, columns like ``head_pos_x``, ``HeadPosX``,
+  ``head.position.x``, ``left_controller_rot_w``, ``controller_right_qx``) and *long* (one row per device
+  sample: time, device, px, py, pz, qx, qy, qz, qw), or any layout through an explicit ``mapping``;
+- JSON Lines (or one JSON array) of frames: ``{"time": t, "head": {"position": [x,y,z], "rotation":
+  [x,y,z,w]}, ...}`` and the OpenVR ``mDeviceToAbsoluteTracking`` 3x4 row-major matrix form;
+- BVH whose joints are the tracked devices (``bvh_devices`` / ``write_bvh``).
+
+Every problem with a file raises ``TrackingFormatError`` with one line naming file, line and field.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+DEVICES: tuple[str, ...] = ("head", "left", "right")
+
+
+class TrackingFormatError(ValueError):
+    """A tracking file that cannot be read; the message is one line naming file, line and field."""
+
+
+def _err(path: str, msg: str, line: int | None = None) -> TrackingFormatError:
+    where = f"{path}: line {line}: " if line is not None else f"{path}: "
+    return TrackingFormatError((where + msg).replace("\r", " ").replace("\n", " "))
+
+
+def _short(value: Any, n: int = 40) -> str:
+    s = repr(value)
+    return s if len(s) <= n else s[: n - 3] + "..."
+
+
+def _list_names(names: Sequence[str], n: int = 24) -> str:
+    shown = ", ".join(names[:n])
+    return shown + (f", ... (+{len(names) - n} more)" if len(names) > n else "")
+
+
+# --------------------------------------------------------------------------------------------------
+# numpy rotation helpers (matrices act on column vectors; quaternions scalar-first w, x, y, z)
+# --------------------------------------------------------------------------------------------------
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """(..., 4) wxyz (normalised here) -> (..., 3, 3)."""
+    q = np.asarray(q, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    m = np.stack(
+        [
+            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+        ],
+        axis=-1,
+    )
+    return m.reshape(q.shape[:-1] + (3, 3))
+
+
+def matrix_to_quat(m: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) -> (..., 4) wxyz with w >= 0, using the best-conditioned of the four formulas."""
+    m = np.asarray(m, dtype=np.float64)
+    m00, m01, m02 = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
+    m10, m11, m12 = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
+    m20, m21, m22 = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
+    cands = np.stack(
+        [
+            np.stack([1 + m00 + m11 + m22, m21 - m12, m02 - m20, m10 - m01], -1),
+            np.stack([m21 - m12, 1 + m00 - m11 - m22, m01 + m10, m02 + m20], -1),
+            np.stack([m02 - m20, m01 + m10, 1 - m00 + m11 - m22, m12 + m21], -1),
+            np.stack([m10 - m01, m02 + m20, m12 + m21, 1 - m00 - m11 + m22], -1),
+        ],
+        axis=-2,
+    )
+    diag = np.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], -1)
+    best = np.argmax(np.nan_to_num(diag, nan=-1.0), axis=-1)
+    q = np.take_along_axis(cands, best[..., None, None].repeat(4, -1), axis=-2)[..., 0, :]
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(q[..., :1] < 0, -q, q)
+
+
+def quat_slerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Shortest-path slerp between unit wxyz quaternions a, b (..., 4) at fractions t (...)."""
+    t = np.asarray(t, dtype=np.float64)[..., None]
+    dot = np.sum(a * b, axis=-1, keepdims=True)
+    b = np.where(dot < 0, -b, b)
+    dot = np.clip(np.abs(dot), 0.0, 1.0)
+    theta = np.arccos(dot)
+    s = np.sin(theta)
+    near = s < 1e-9
+    safe = np.where(near, 1.0, s)
+    wa = np.where(near, 1 - t, np.sin((1 - t) * theta) / safe)
+    wb = np.where(near, t, np.sin(t * theta) / safe)
+    q = wa * a + wb * b
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def axis_rotation(axis: str, deg: float | np.ndarray) -> np.ndarray:
+    """Right-handed rotation by ``deg`` degrees about x, y or z; (..., 3, 3)."""
+    a = np.deg2rad(np.asarray(deg, dtype=np.float64))
+    c, s = np.cos(a), np.sin(a)
+    o, z = np.ones_like(a), np.zeros_like(a)
+    rows = {
+        "x": [o, z, z, z, c, -s, z, s, c],
+        "y": [c, z, s, z, o, z, -s, z, c],
+        "z": [c, -s, z, s, c, z, z, z, o],
+    }[axis.lower()]
+    return np.stack(rows, axis=-1).reshape(a.shape + (3, 3))
+
+
+def euler_to_matrix(angles_deg: np.ndarray, order: str) -> np.ndarray:
+    """Intrinsic Euler angles in degrees, BVH style: order "ZXY" -> Rz(a0) @ Rx(a1) @ Ry(a2)."""
+    out = None
+    for i, ax in enumerate(order):
+        r = axis_rotation(ax, angles_deg[..., i])
+        out = r if out is None else out @ r
+    return out
+
+
+def matrix_to_euler_zxy(m: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) -> (..., 3) degrees (z, x, y) with R = Rz(z) @ Rx(x) @ Ry(y); x in [-90, 90]."""
+    sx = np.clip(m[..., 2, 1], -1.0, 1.0)
+    x = np.arcsin(sx)
+    z = np.arctan2(-m[..., 0, 1], m[..., 1, 1])
+    y = np.arctan2(-m[..., 2, 0], m[..., 2, 2])
+    lock = np.abs(sx) > 1 - 1e-9  # gimbal lock: put everything into z
+    z = np.where(lock, np.arctan2(m[..., 1, 0], m[..., 0, 0]), z)
+    y = np.where(lock, 0.0, y)
+    return np.rad2deg(np.stack([z, x, y], axis=-1))
+
+
+# --------------------------------------------------------------------------------------------------
+# raw recording
+# --------------------------------------------------------------------------------------------------
+
+@dataclass
+class RawDevice:
+    """Samples of one device as stored in the file (file axes, units and time base)."""
+
+    times: np.ndarray  # (M,) float64, file time units (NaN where missing)
+    pos: np.ndarray  # (M, 3)
+    quat: np.ndarray  # (M, 4) wxyz, not necessarily normalised
+    valid: np.ndarray  # (M,) bool: explicit validity flags from the file (finiteness is checked later)
+    lines: np.ndarray  # (M,) int: file line (or frame number) of each sample
+
+
+@dataclass
+class RawRecording:
+    """What a reader found: devices, how time is given, and hints for auto-detection."""
+
+    path: str
+    fmt: str
+    devices: dict[str, RawDevice]
+    time_key: str = ""  # column/key holding time ("" = none, samples are frames)
+    time_units: str | None = None  # fixed by the format (BVH: "s") or by the time column's name
+    meta: dict[str, str] = field(default_factory=dict)  # our writers' metadata header, if present
+    default_convention: str = "openxr"  # what to assume when the data cannot tell handedness
+    warnings: list[str] = field(default_factory=list)
+
+
+def _device_arrays(n: int) -> dict[str, np.ndarray]:
+    return {
+        "times": np.full(n, np.nan),
+        "pos": np.full((n, 3), np.nan),
+        "quat": np.full((n, 4), np.nan),
+        "valid": np.ones(n, dtype=bool),
+        "lines": np.zeros(n, dtype=np.int64),
+    }
+
+
+def _parse_meta(line: str) -> dict[str, str]:
+    """Our writers' header: ``# mmd-tracking: key=value key=value``."""
+    m = re.match(r"\s*#\s*mmd-tracking:?\s*(.*)$", line)
+    if not m:
+        return {}
+    return dict(kv.split("=", 1) for kv in m.group(1).split() if "=" in kv)
+
+
+# --------------------------------------------------------------------------------------------------
+# name recognition, shared by CSV columns, JSON keys and BVH joints
+# --------------------------------------------------------------------------------------------------
+
+_HEAD_TOKENS = {"head", "hmd", "headset", "centereye", "camera", "maincamera", "eye", "eyes"}
+_LEFT_TOKENS = {"left", "l", "lefthand", "leftcontroller", "lhand", "lcontroller", "ltouch", "lh",
+                "lefthandcontroller", "leftwrist", "lwrist"}
+_RIGHT_TOKENS = {"right", "r", "righthand", "rightcontroller", "rhand", "rcontroller", "rtouch", "rh",
+                 "righthandcontroller", "rightwrist", "rwrist"}
+_POS_TOKENS = {"pos", "position", "p", "loc", "location", "translation", "trans", "positions"}
+_ROT_TOKENS = {"rot", "rotation", "quat", "quaternion", "q", "orientation", "ori", "orient", "rotations"}
+_COMPS = ("x", "y", "z", "w")
+_TIME_TOKENS = {"time", "timestamp", "t", "ts", "seconds", "sec", "secs", "elapsed", "stamp"}
+_FRAME_TOKENS = {"frame", "frames", "frameindex", "framecount", "framenumber", "index", "idx", "sample"}
+_DEVICE_COL_TOKENS = {"device", "name", "tracker", "role", "node", "id", "joint", "object", "source",
+                      "target", "part", "bodypart", "label", "type", "controller", "hand", "devicename"}
+_UNIT_TOKENS = {"s": "s", "sec": "s", "secs": "s", "seconds": "s", "ms": "ms", "msec": "ms", "millis": "ms",
+                "milliseconds": "ms", "us": "us", "usec": "us", "micros": "us", "microseconds": "us",
+                "ns": "ns", "nsec": "ns", "nanos": "ns", "nanoseconds": "ns"}
+
+
+def name_tokens(name: str) -> list[str]:
+    """Split a column/key name into lowercase tokens: ``HMDPosX`` -> [hmd, pos, x]."""
+    s = re.sub(r"([a-z0-9])([A-Z])", r"\1 \2", str(name))
+    s = re.sub(r"([A-Z]+)([A-Z][a-z])", r"\1 \2", s)
+    return [t for t in re.split(r"[^A-Za-z0-9]+", s.lower()) if t]
+
+
+def device_of(tokens: Iterable[str]) -> str | None:
+    """Which tracked device a set of name tokens refers to (None if none or ambiguous)."""
+    toks = set(tokens)
+    found = set()
+    if toks & _HEAD_TOKENS:
+        found.add("head")
+    if toks & _LEFT_TOKENS:
+        found.add("left")
+    if toks & _RIGHT_TOKENS:
+        found.add("right")
+    if len(found) == 2 and "head" in found and "camera" in toks:  # "left camera" etc. is not the HMD
+        found.discard("head")
+    return found.pop() if len(found) == 1 else None
+
+
+def device_of_value(value: str) -> str | None:
+    """Device from a long-layout value: head/hmd, left/left_controller/LeftHand/l, ``/user/hand/left``."""
+    return device_of(name_tokens(value))
+
+
+def _classify_column(name: str) -> tuple[str | None, str | None, str | None]:
+    """(device, quantity 'pos'/'rot', component x/y/z/w) of a wide-layout column, None where unknown."""
+    toks = name_tokens(name)
+    if not toks:
+        return None, None, None
+    dev = device_of(toks[:-1]) if len(toks) > 1 else None
+    last = toks[-1]
+    qty = None
+    comp = None
+    if last in _COMPS:
+        comp = last
+        rest = toks[:-1]
+    elif len(last) >= 2 and last[-1] in _COMPS and last[:-1] in (_POS_TOKENS | _ROT_TOKENS):
+        comp = last[-1]
+        rest = toks[:-1] + [last[:-1]]
+    else:
+        return dev, None, None
+    rs = set(rest)
+    if rs & _ROT_TOKENS:
+        qty = "rot"
+    elif rs & _POS_TOKENS:
+        qty = "pos"
+    elif comp == "w":
+        qty = "rot"
+    else:
+        qty = "pos?"  # bare x/y/z: a position unless the device also has rotation x/y/z without a name
+    if dev is None:
+        dev = device_of(rest)
+    return dev, qty, comp
+
+
+def _is_time_name(name: str) -> int:
+    """2 for a time column, 1 for a frame-number column, 0 otherwise."""
+    toks = name_tokens(name)
+    if not toks or device_of(toks) is not None:
+        return 0
+    ts = set(toks)
+    if ts & _TIME_TOKENS or (len(toks) == 1 and toks[0] in _UNIT_TOKENS and toks[0] != "s"):
+        return 2
+    if ts & _FRAME_TOKENS:
+        return 1
+    return 0
+
+
+def _time_units_from_name(name: str) -> str | None:
+    toks = name_tokens(name)
+    for t in reversed(toks):
+        if t in _UNIT_TOKENS and not (t == "s" and len(toks) == 1):
+            return _UNIT_TOKENS[t]
+    if set(toks) & _FRAME_TOKENS and not set(toks) & _TIME_TOKENS:
+        return "frames"
+    return None
+
+
+# --------------------------------------------------------------------------------------------------
+# CSV / TSV
+# --------------------------------------------------------------------------------------------------
+
+_MISSING = {"", "nan", "-nan", "null", "none", "na", "n/a", "-", "?", "nil", "undefined"}
+
+
+def _read_text(path: str) -> str:
+    p = Path(path)
+    if not p.is_file():
+        raise _err(path, "file not found")
+    data = p.read_bytes()
+    if data[:2] in (b"\xff\xfe", b"\xfe\xff"):
+        return data.decode("utf-16")
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        pass
+    return data.decode("latin-1")
+
+
+def _sniff_delimiter(header: str) -> str | None:
+    counts = {d: header.count(d) for d in (",", "\t", ";", "|")}
+    best = max(counts, key=lambda d: counts[d])
+    return best if counts[best] > 0 else None  # None = runs of whitespace
+
+
+def _split_rows(lines: list[tuple[int, str]], delim: str | None) -> list[tuple[int, list[str]]]:
+    if delim is None:
+        return [(n, s.split()) for n, s in lines]
+    reader = csv.reader(io.StringIO("\n".join(s for _, s in lines)), delimiter=delim, skipinitialspace=True)
+    rows = list(reader)
+    return [(n, [c.strip() for c in r]) for (n, _), r in zip(lines, rows)]
+
+
+def _number(path: str, cell: str, line: int, col: str, decimal_comma: bool) -> float:
+    s = cell.strip().strip('"').strip()
+    if s.lower() in _MISSING:
+        return math.nan
+    if decimal_comma and "," in s and "." not in s:
+        s = s.replace(",", ".")
+    try:
+        return float(s)
+    except ValueError:
+        raise _err(path, f"column {col!r}: non-numeric value {_short(cell)}", line) from None
+
+
+_WIDE_KEYS = tuple(f"{d}.{q}.{c}" for d in DEVICES for q, cs in (("pos", "xyz"), ("rot", "xyzw")) for c in cs)
+_LONG_KEYS = ("device",) + tuple(f"{q}.{c}" for q, cs in (("pos", "xyz"), ("rot", "xyzw")) for c in cs)
+MAPPING_KEYS: tuple[str, ...] = ("time",) + _WIDE_KEYS + _LONG_KEYS + tuple(f"device.{d}" for d in DEVICES)
+
+
+def _resolve_column(path: str, header: list[str], key: str, col: Any, line: int) -> int:
+    if isinstance(col, (int, np.integer)) and not isinstance(col, bool):
+        if not 0 <= int(col) < len(header):
+            raise _err(path, f"mapping[{key!r}] = {col}: column index out of range (file has {len(header)} columns)", line)
+        return int(col)
+    if col in header:
+        return header.index(col)
+    low = [h.lower() for h in header]
+    if str(col).lower() in low:
+        return low.index(str(col).lower())
+    raise _err(path, f"mapping[{key!r}] = {col!r}: no such column; found: {_list_names(header)}", line)
+
+
+def read_csv(path: str, mapping: Mapping[str, Any] | None = None) -> RawRecording:
+    """Read a wide or long CSV/TSV tracking file (see module docstring)."""
+    path = str(path)
+    text = _read_text(path)
+    meta: dict[str, str] = {}
+    lines: list[tuple[int, str]] = []
+    for n, s in enumerate(text.splitlines(), start=1):
+        if not s.strip():
+            continue
+        if s.lstrip().startswith("#") or s.lstrip().startswith("//"):
+            meta.update(_parse_meta(s))
+            continue
+        lines.append((n, s))
+    if not lines:
+        raise _err(path, "file is empty (no header, no data)")
+    delim = _sniff_delimiter(lines[0][1])
+    rows = _split_rows(lines, delim)
+    header_line, header = rows[0]
+    if all(_looks_number(h) for h in header):
+        if not mapping:
+            raise _err(path, "no header row: the first line holds numbers; name the columns or pass mapping= "
+                       "with 0-based column indices", header_line)
+        header, data = [f"column{i}" for i in range(len(header))], rows  # headerless: columns by index
+    else:
+        header = [h.strip().strip('"') for h in header]
+        data = rows[1:]
+    if not data:
+        raise _err(path, "no data rows after the header", header_line)
+    decimal_comma = delim == ";"
+    mapping = dict(mapping or {})
+    for k in mapping:
+        if k not in MAPPING_KEYS:
+            raise ValueError(f"mapping key {k!r} is not one of: time, <dev>.pos.x..z, <dev>.rot.x..w "
+                             "(dev = head/left/right), device, pos.x..z, rot.x..w, device.<dev>")
+    cols = {k: _resolve_column(path, header, k, v, header_line) for k, v in mapping.items() if not k.startswith("device.")}
+    long_layout = "device" in cols or any(k in cols for k in _LONG_KEYS[1:])
+    if not long_layout and not any(k in cols for k in _WIDE_KEYS):
+        long_layout = _find_device_column(header) is not None and not _has_wide_columns(header)
+
+    time_col = cols.get("time")
+    if time_col is None and "time" not in mapping:
+        time_col = _find_time_column(header)
+    time_key = header[time_col] if time_col is not None else ""
+    rec = RawRecording(path=path, fmt="csv_long" if long_layout else "csv", devices={}, time_key=time_key,
+                       time_units=_time_units_from_name(time_key) if time_key else None, meta=meta,
+                       default_convention="unity")
+    if long_layout:
+        _read_long(path, header, header_line, data, cols, mapping, time_col, decimal_comma, rec)
+    else:
+        _read_wide(path, header, header_line, data, cols, time_col, decimal_comma, rec)
+    return rec
+
+
+def _looks_number(s: str) -> bool:
+    try:
+        float(s.strip().strip('"'))
+        return True
+    except ValueError:
+        return False
+
+
+def _find_time_column(header: list[str]) -> int | None:
+    best, score = None, 0
+    for i, h in enumerate(header):
+        s = _is_time_name(h)
+        if s > score:
+            best, score = i, s
+    return best
+
+
+def _find_device_column(header: list[str]) -> int | None:
+    for i, h in enumerate(header):
+        toks = name_tokens(h)
+        if len(toks) <= 2 and set(toks) & _DEVICE_COL_TOKENS and _classify_column(h)[2] is None:
+            return i
+    return None
+
+
+def _has_wide_columns(header: list[str]) -> bool:
+    return any(_classify_column(h)[0] is not None and _classify_column(h)[2] is not None for h in header)
+
+
+def _expected_wide() -> str:
+    return ("a time column and, per device (head/hmd, left/left_controller, right/right_controller), "
+            "position x/y/z and quaternion x/y/z/w columns, e.g. head_pos_x ... head_rot_w")
+
+
+def _read_wide(path, header, header_line, data, cols, time_col, decimal_comma, rec) -> None:
+    slots: dict[str, int] = {k: v for k, v in cols.items() if k in _WIDE_KEYS}
+    pending: dict[str, list[int]] = {}
+    for i, h in enumerate(header):
+        if i == time_col or i in slots.values():
+            continue
+        dev, qty, comp = _classify_column(h)
+        if dev is None or comp is None:
+            continue
+        pending.setdefault(f"{dev}.{qty}.{comp}", []).append(i)
+    # bare x/y/z ('head_x') are positions unless named rotation x/y/z exist without w (euler, refused below)
+    for dev in DEVICES:
+        for c in "xyz":
+            bare = pending.pop(f"{dev}.pos?.{c}", [])
+            key = f"{dev}.pos.{c}"
+            if bare and key not in pending and key not in slots:
+                pending[key] = bare
+            elif bare:
+                pending.setdefault(key, []).extend(bare)
+    for key, idx in pending.items():
+        if key in slots:
+            continue
+        if len(idx) > 1:
+            raise _err(path, f"ambiguous columns for {key}: {', '.join(repr(header[i]) for i in idx)}; "
+                       "pass mapping= to choose", header_line)
+        slots[key] = idx[0]
+    missing = [k for k in _WIDE_KEYS if k not in slots]
+    for dev in DEVICES:
+        have = {c for c in "xyz" if f"{dev}.rot.{c}" in slots}
+        if have == set("xyz") and f"{dev}.rot.w" not in slots:
+            raise _err(path, f"{dev} rotation has x/y/z columns but no w: Euler angles are not supported, "
+                       "quaternions (x, y, z, w) are needed", header_line)
+    if missing:
+        devs_missing = sorted({k.split(".")[0] for k in missing}, key=DEVICES.index)
+        raise _err(path, f"missing columns for {', '.join(devs_missing)} ({', '.join(missing[:6])}"
+                   f"{', ...' if len(missing) > 6 else ''}); expected {_expected_wide()}; "
+                   f"found: {_list_names(header)}", header_line)
+    n = len(data)
+    arrays = {d: _device_arrays(n) for d in DEVICES}
+    times = np.full(n, np.nan)
+    need = max(list(slots.values()) + ([time_col] if time_col is not None else []))
+    keep = np.ones(n, dtype=bool)
+    for r, (line, cells) in enumerate(data):
+        if len(cells) <= need:
+            if r == n - 1:  # a logger killed mid-write leaves a short last line
+                rec.warnings.append(f"{path}: line {line}: last row has {len(cells)} of {len(header)} fields "
+                                    "(truncated?); ignored")
+                keep[r] = False
+                continue
+            raise _err(path, f"row has {len(cells)} fields, the header has {len(header)}", line)
+        if time_col is not None:
+            times[r] = _number(path, cells[time_col], line, header[time_col], decimal_comma)
+        else:
+            times[r] = r
+        for dev in DEVICES:
+            a = arrays[dev]
+            a["lines"][r] = line
+            for j, c in enumerate("xyz"):
+                k = slots[f"{dev}.pos.{c}"]
+                a["pos"][r, j] = _number(path, cells[k], line, header[k], decimal_comma)
+            for j, c in enumerate("wxyz"):
+                k = slots[f"{dev}.rot.{c}"]
+                a["quat"][r, j] = _number(path, cells[k], line, header[k], decimal_comma)
+    for dev in DEVICES:
+        a = arrays[dev]
+        rec.devices[dev] = RawDevice(times[keep], a["pos"][keep], a["quat"][keep], a["valid"][keep], a["lines"][keep])
+
+
+def _read_long(path, header, header_line, data, cols, mapping, time_col, decimal_comma, rec) -> None:
+    dcol = cols.get("device")
+    if dcol is None:
+        dcol = _find_device_column(header)
+    if dcol is None:
+        raise _err(path, f"long layout needs a device column (device/name/tracker/role); found: "
+                   f"{_list_names(header)}", header_line)
+    slots: dict[str, int] = {k: v for k, v in cols.items() if k in _LONG_KEYS[1:]}
+    for i, h in enumerate(header):
+        if i in (dcol, time_col) or i in slots.values():
+            continue
+        _, qty, comp = _classify_column(h)
+        if comp is None:
+            continue
+        qty = "pos" if qty == "pos?" else qty
+        slots.setdefault(f"{qty}.{comp}", i)
+    missing = [k for k in _LONG_KEYS[1:] if k not in slots]
+    if missing:
+        raise _err(path, f"long layout: missing columns {', '.join(missing)}; expected time, device, px, py, pz, "
+                   f"qx, qy, qz, qw (or pos_x.., rot_x..); found: {_list_names(header)}", header_line)
+    value_map = {str(v).lower(): k.split(".", 1)[1] for k, v in mapping.items() if k.startswith("device.")}
+    per_dev: dict[str, list[tuple[int, list[str]]]] = {d: [] for d in DEVICES}
+    ignored: dict[str, int] = {}
+    need = max(list(slots.values()) + [dcol] + ([time_col] if time_col is not None else []))
+    for r, (line, cells) in enumerate(data):
+        if len(cells) <= need:
+            if r == len(data) - 1:
+                rec.warnings.append(f"{path}: line {line}: last row has {len(cells)} of {len(header)} fields "
+                                    "(truncated?); ignored")
+                continue
+            raise _err(path, f"row has {len(cells)} fields, the header has {len(header)}", line)
+        v = cells[dcol].strip().strip('"')
+        dev = value_map.get(v.lower()) if value_map else None
+        if dev is None and not value_map:
+            dev = device_of_value(v)
+        if dev is None:
+            ignored[v] = ignored.get(v, 0) + 1
+            continue
+        per_dev[dev].append((line, cells))
+    empty = [d for d in DEVICES if not per_dev[d]]
+    if empty:
+        raise _err(path, f"no rows for device(s) {', '.join(empty)} in column {header[dcol]!r}; device values "
+                   f"found: {_list_names(sorted(set(ignored)) + [d for d in DEVICES if per_dev[d]])}; "
+                   "pass mapping={'device.head': ..., 'device.left': ..., 'device.right': ...}", header_line)
+    if ignored:
+        rec.warnings.append(f"{path}: ignored rows of other devices: "
+                            + ", ".join(f"{k!r} ({v})" for k, v in sorted(ignored.items())))
+    for dev in DEVICES:
+        rows = per_dev[dev]
+        a = _device_arrays(len(rows))
+        for r, (line, cells) in enumerate(rows):
+            a["lines"][r] = line
+            a["times"][r] = (_number(path, cells[time_col], line, header[time_col], decimal_comma)
+                             if time_col is not None else r)
+            for j, c in enumerate("xyz"):
+                k = slots[f"pos.{c}"]
+                a["pos"][r, j] = _number(path, cells[k], line, header[k], decimal_comma)
+            for j, c in enumerate("wxyz"):
+                k = slots[f"rot.{c}"]
+                a["quat"][r, j] = _number(path, cells[k], line, header[k], decimal_comma)
+        rec.devices[dev] = RawDevice(a["times"], a["pos"], a["quat"], a["valid"], a["lines"])
+
+
+_WIDE_STYLES: dict[str, tuple[str, dict[str, str], str, str]] = {
+    # style: (time column, device names, position pattern, rotation pattern)
+    "snake": ("time", {"head": "head", "left": "left", "right": "right"}, "{d}_pos_{c}", "{d}_rot_{c}"),
+    "hmd": ("timestamp", {"head": "hmd", "left": "left_controller", "right": "right_controller"},
+            "{d}_pos_{c}", "{d}_rot_{c}"),
+    "camel": ("Time", {"head": "Head", "left": "LeftHand", "right": "RightHand"}, "{d}Pos{C}", "{d}Rot{C}"),
+    "dotted": ("t", {"head": "head", "left": "left", "right": "right"}, "{d}.position.{c}", "{d}.rotation.{c}"),
+    "q": ("time", {"head": "hmd", "left": "controller_left", "right": "controller_right"}, "{d}_p{c}", "{d}_q{c}"),
+}
+WIDE_STYLES: tuple[str, ...] = tuple(_WIDE_STYLES)
+
+
+def _fmt(x: float) -> str:
+    return "nan" if not np.isfinite(x) else repr(float(x))
+
+
+def _meta_line(meta: Mapping[str, Any]) -> str:
+    return "# mmd-tracking: " + " ".join(f"{k}={v}" for k, v in meta.items())
+
+
+def write_csv_wide(path: str, times: np.ndarray, poses: Mapping[str, tuple[np.ndarray, np.ndarray]], *,
+                   style: str = "snake", quat_order: str = "xyzw", delimiter: str = ",",
+                   time_name: str | None = None, meta: Mapping[str, Any] | None = None) -> None:
+    """One row per frame; ``poses[dev] = (pos (N,3), quat wxyz (N,4))`` already in file axes/units."""
+    tname, names, ppat, rpat = _WIDE_STYLES[style]
+    tname = time_name or tname
+    order = {"xyzw": "xyzw", "wxyz": "wxyz"}[quat_order]
+    head = [tname]
+    cols = []
+    for d in DEVICES:
+        for c in "xyz":
+            head.append(ppat.format(d=names[d], c=c, C=c.upper()))
+            cols.append((d, "pos", "xyz".index(c)))
+        for c in order:
+            head.append(rpat.format(d=names[d], c=c, C=c.upper()))
+            cols.append((d, "rot", "wxyz".index(c)))
+    out = io.StringIO()
+    if meta:
+        out.write(_meta_line(meta) + "\n")
+    out.write(delimiter.join(head) + "\n")
+    for i in range(len(times)):
+        vals = [_fmt(times[i])]
+        for d, q, j in cols:
+            vals.append(_fmt(poses[d][0][i, j] if q == "pos" else poses[d][1][i, j]))
+        out.write(delimiter.join(vals) + "\n")
+    Path(path).write_text(out.getvalue())
+
+
+def write_csv_long(path: str, times: np.ndarray, poses: Mapping[str, tuple[np.ndarray, np.ndarray]], *,
+                   device_names: Mapping[str, str] | None = None, delimiter: str = ",",
+                   meta: Mapping[str, Any] | None = None) -> None:
+    """One row per device sample: time, device, px, py, pz, qx, qy, qz, qw."""
+    names = dict(device_names or {"head": "hmd", "left": "left_controller", "right": "right_controller"})
+    out = io.StringIO()
+    if meta:
+        out.write(_meta_line(meta) + "\n")
+    out.write(delimiter.join(["time", "device", "px", "py", "pz", "qx", "qy", "qz", "qw"]) + "\n")
+    for i in range(len(times)):
+        for d in DEVICES:
+            p, q = poses[d][0][i], poses[d][1][i]
+            vals = [_fmt(times[i]), names[d]] + [_fmt(v) for v in p] + [_fmt(q[1]), _fmt(q[2]), _fmt(q[3]), _fmt(q[0])]
+            out.write(delimiter.join(vals) + "\n")
+    Path(path).write_text(out.getvalue())
+
+
+# --------------------------------------------------------------------------------------------------
+# JSON Lines
+# --------------------------------------------------------------------------------------------------
+
+_JSON_TIME_KEYS = ("time", "t", "timestamp", "ts", "time_s", "seconds", "elapsed", "timestamp_ms",
+                   "time_ms", "timestamp_us", "timestamp_ns", "frame", "frame_index", "frameindex")
+_MATRIX_KEYS = {"mdevicetoabsolutetracking", "devicetoabsolutetracking", "matrix", "transform", "matrix34",
+                "matrix44", "m", "mat", "world", "worldmatrix", "matrixworld"}
+_POS_KEYS = {"position", "pos", "p", "translation", "location", "loc", "t", "xyz"}
+_ROT_KEYS = {"rotation", "rot", "orientation", "quaternion", "quat", "q", "r", "ori"}
+_VALID_KEYS = {"bposeisvalid", "poseisvalid", "valid", "isvalid", "tracked", "istracked", "posevalid",
+               "bdeviceisconnected", "connected", "isconnected"}
+_CONTAINER_KEYS = ("devices", "poses", "trackers", "tracking", "data", "nodes")
+_ROLE_KEYS = ("role", "name", "device", "id", "type", "node", "class", "controllerrole", "etrackedcontrollerrole",
+              "trackeddeviceclass", "label", "hand")
+
+
+def _lower_keys(d: Mapping[str, Any]) -> dict[str, Any]:
+    return {re.sub(r"[^a-z0-9]", "", str(k).lower()): v for k, v in d.items()}
+
+
+def _json_numbers(path, value, line, fieldname, n) -> np.ndarray:
+    if isinstance(value, Mapping):
+        lk = _lower_keys(value)
+        comps = "xyz" if n == 3 else "xyzw"
+        if all(c in lk for c in comps):
+            value = [lk[c] for c in comps]
+        else:
+            raise _err(path, f"{fieldname}: expected keys {'/'.join(comps)}, found {_list_names(list(value))}", line)
+    if not isinstance(value, (list, tuple)) or len(value) != n:
+        raise _err(path, f"{fieldname}: expected {n} numbers, found {_short(value)}", line)
+    out = np.empty(n)
+    for i, v in enumerate(value):
+        if v is None:
+            out[i] = math.nan
+        elif isinstance(v, bool) or not isinstance(v, (int, float)):
+            if isinstance(v, str) and v.strip().lower() in _MISSING:
+                out[i] = math.nan
+                continue
+            raise _err(path, f"{fieldname}[{i}]: non-numeric value {_short(v)}", line)
+        else:
+            out[i] = float(v)
+    return out
+
+
+def _json_matrix(path, value, line, fieldname) -> np.ndarray:
+    flat = value
+    if isinstance(value, (list, tuple)) and value and isinstance(value[0], (list, tuple)):
+        if len(value) not in (3, 4) or any(len(r) != 4 for r in value):
+            raise _err(path, f"{fieldname}: expected a 3x4 or 4x4 matrix, found {_short(value)}", line)
+        flat = [v for r in value[:3] for v in r]
+    elif isinstance(value, (list, tuple)) and len(value) in (12, 16):
+        flat = list(value[:12])
+    else:
+        raise _err(path, f"{fieldname}: expected a 3x4 or 4x4 matrix (nested rows or 12/16 numbers), "
+                   f"found {_short(value)}", line)
+    return _json_numbers(path, flat, line, fieldname, 12).reshape(3, 4)
+
+
+def _bare_key(k: Any) -> str:
+    """Key without separators, case or a component-order suffix: 'quaternion_wxyz' -> 'quaternion'."""
+    s = re.sub(r"[^a-z0-9]", "", str(k).lower())
+    for suffix in ("wxyz", "xyzw", "xyz"):
+        if s.endswith(suffix) and len(s) > len(suffix):
+            return s[: -len(suffix)]
+    return s
+
+
+def _json_pose(path: str, rec: Any, line: int, dev: str, quat_order: str) -> tuple[np.ndarray, np.ndarray, bool]:
+    """(pos (3,), quat wxyz (4,), valid) from one device record."""
+    nan3, nan4 = np.full(3, np.nan), np.full(4, np.nan)
+    if rec is None:
+        return nan3, nan4, False
+    if isinstance(rec, (list, tuple)):  # bare matrix
+        m = _json_matrix(path, rec, line, dev)
+        return m[:, 3], matrix_to_quat(m[:, :3]), True
+    if not isinstance(rec, Mapping):
+        raise _err(path, f"{dev}: expected an object with position/rotation or a matrix, found {_short(rec)}", line)
+    lk = _lower_keys(rec)
+    valid = True
+    for k in _VALID_KEYS:
+        if k in lk and lk[k] is not None and not bool(lk[k]):
+            valid = False
+    if "etrackingresult" in lk:
+        r = lk["etrackingresult"]
+        valid &= (r == 200) or (isinstance(r, str) and r.lower().endswith("running_ok"))
+    if isinstance(lk.get("pose"), (list, tuple)):
+        m = _json_matrix(path, lk["pose"], line, f"{dev}.pose")
+        return m[:, 3], matrix_to_quat(m[:, :3]), valid
+    if "pose" in lk and isinstance(lk["pose"], Mapping):
+        p, q, v = _json_pose(path, lk["pose"], line, f"{dev}.pose", quat_order)
+        return p, q, v and valid
+    for k in _MATRIX_KEYS:
+        if k in lk and lk[k] is not None:
+            orig = next(o for o in rec if re.sub(r"[^a-z0-9]", "", str(o).lower()) == k)
+            m = _json_matrix(path, lk[k], line, f"{dev}.{orig}")
+            return m[:, 3], matrix_to_quat(m[:, :3]), valid
+    pk = next((k for k in rec if _bare_key(k) in _POS_KEYS), None)
+    rk = next((k for k in rec if _bare_key(k) in _ROT_KEYS), None)
+    if pk is None or rk is None:
+        raise _err(path, f"{dev}: expected position and rotation (or mDeviceToAbsoluteTracking), found keys "
+                   f"{_list_names([str(k) for k in rec])}", line)
+    pos = _json_numbers(path, rec[pk], line, f"{dev}.{pk}", 3) if rec[pk] is not None else nan3
+    rv = rec[rk]
+    if rv is None:
+        return pos, nan4, False
+    q = _json_numbers(path, rv, line, f"{dev}.{rk}", 4)
+    order = quat_order
+    if isinstance(rv, Mapping):
+        order = "xyzw"  # named components: the order in the file does not matter
+    elif order == "auto":
+        order = "wxyz" if "wxyz" in str(rk).lower() else "xyzw"
+    quat = q[[3, 0, 1, 2]] if order == "xyzw" else q
+    return pos, quat, valid
+
+
+def _json_devices(path: str, obj: Mapping[str, Any], line: int) -> dict[str, Any]:
+    found: dict[str, Any] = {}
+    for k, v in obj.items():
+        dev = device_of(name_tokens(k))
+        if dev and dev not in found and not (isinstance(v, (int, float, str)) and not isinstance(v, bool)):
+            found[dev] = v
+    if len(found) < 3:
+        for ck in _CONTAINER_KEYS:
+            cont = next((v for k, v in obj.items() if str(k).lower() == ck), None)
+            if isinstance(cont, Mapping):
+                for k, v in cont.items():
+                    dev = device_of(name_tokens(k))
+                    if dev and dev not in found:
+                        found[dev] = v
+            elif isinstance(cont, list):
+                for i, item in enumerate(cont):
+                    if not isinstance(item, Mapping):
+                        continue
+                    lk = _lower_keys(item)
+                    dev = None
+                    for rk in _ROLE_KEYS:
+                        if isinstance(lk.get(rk), str):
+                            dev = device_of_value(lk[rk])
+                            if dev:
+                                break
+                    if dev is None and lk.get("index", lk.get("deviceindex", i if ck == "poses" else None)) == 0:
+                        dev = "head"  # OpenVR: device 0 is always the HMD
+                    if dev and dev not in found:
+                        found[dev] = item
+    return found
+
+
+def read_jsonl(path: str, quat_order: str = "auto") -> RawRecording:
+    """Read JSON Lines (one frame object per line), or a JSON array of frame objects."""
+    path = str(path)
+    text = _read_text(path)
+    stripped = text.strip()
+    if not stripped:
+        raise _err(path, "file is empty")
+    frames: list[tuple[int, Any]] = []
+    doc: Any = None
+    if stripped.startswith("["):
+        try:
+            doc = json.loads(stripped)
+        except json.JSONDecodeError as e:
+            raise _err(path, f"invalid JSON ({e.msg}, column {e.colno})", e.lineno) from None
+    elif stripped.startswith("{"):
+        try:
+            json.loads(stripped.splitlines()[0])
+        except json.JSONDecodeError:
+            try:  # one pretty-printed document {"frames": [...]}
+                doc = json.loads(stripped)
+            except json.JSONDecodeError:
+                doc = None
+            if not (isinstance(doc, Mapping) and isinstance(doc.get("frames"), list)):
+                doc = None
+    if doc is not None:
+        if isinstance(doc, Mapping):
+            doc = doc["frames"]
+        frames = [(i + 1, f) for i, f in enumerate(doc)]
+    else:
+        for n, s in enumerate(text.splitlines(), start=1):
+            if not s.strip() or s.lstrip().startswith("//"):
+                continue
+            try:
+                frames.append((n, json.loads(s)))
+            except json.JSONDecodeError as e:
+                raise _err(path, f"invalid JSON ({e.msg}, column {e.colno})", n) from None
+    meta: dict[str, str] = {}
+    if frames and isinstance(frames[0][1], Mapping) and set(frames[0][1]) == {"meta"}:
+        meta = {str(k): str(v) for k, v in dict(frames[0][1]["meta"]).items()}
+        frames = frames[1:]
+    if not frames:
+        raise _err(path, "no frames")
+    n = len(frames)
+    arrays = {d: _device_arrays(n) for d in DEVICES}
+    times = np.full(n, np.nan)
+    time_key = ""
+    for r, (line, obj) in enumerate(frames):
+        if not isinstance(obj, Mapping):
+            raise _err(path, f"expected one JSON object per frame, found {_short(obj)}", line)
+        if r == 0:
+            keys = {str(k).lower(): str(k) for k in obj}
+            time_key = next((keys[k] for k in _JSON_TIME_KEYS if k in keys), "")
+        if time_key:
+            tv = obj.get(time_key)
+            if tv is None:
+                times[r] = math.nan
+            elif isinstance(tv, bool) or not isinstance(tv, (int, float)):
+                raise _err(path, f"{time_key}: non-numeric value {_short(tv)}", line)
+            else:
+                times[r] = float(tv)
+        else:
+            times[r] = r
+        devs = _json_devices(path, obj, line)
+        if r == 0 and len(devs) < 3:
+            missing = [d for d in DEVICES if d not in devs]
+            raise _err(path, f"no {', '.join(missing)} device found; expected keys like head/hmd, left/left_hand/"
+                       f"left_controller, right/...; found keys: {_list_names([str(k) for k in obj])}", line)
+        for d in DEVICES:
+            a = arrays[d]
+            a["lines"][r] = line
+            p, q, v = _json_pose(path, devs.get(d), line, d, quat_order)
+            a["pos"][r], a["quat"][r], a["valid"][r] = p, q, v
+    rec = RawRecording(path=path, fmt="jsonl", devices={}, time_key=time_key,
+                       time_units=_time_units_from_name(time_key) if time_key else None, meta=meta,
+                       default_convention="openxr")
+    for d in DEVICES:
+        a = arrays[d]
+        rec.devices[d] = RawDevice(times.copy(), a["pos"], a["quat"], a["valid"], a["lines"])
+    return rec
+
+
+def write_jsonl(path: str, times: np.ndarray, poses: Mapping[str, tuple[np.ndarray, np.ndarray]], *,
+                style: str = "pose", meta: Mapping[str, Any] | None = None) -> None:
+    """Frames as JSON Lines: style "pose" ({"time", "head": {"position", "rotation" xyzw}}) or "openvr"
+    ({"time", "hmd": {"mDeviceToAbsoluteTracking": 3x4 rows, "bPoseIsValid": true}, ...})."""
+    names = {"pose": {"head": "head", "left": "left", "right": "right"},
+             "openvr": {"head": "hmd", "left": "left_controller", "right": "right_controller"}}[style]
+    out = io.StringIO()
+    if meta:
+        out.write(json.dumps({"meta": dict(meta)}) + "\n")
+    for i in range(len(times)):
+        frame: dict[str, Any] = {"time": float(times[i])}
+        for d in DEVICES:
+            p, q = poses[d][0][i], poses[d][1][i]
+            if style == "pose":
+                frame[names[d]] = {"position": [float(v) for v in p],
+                                   "rotation": [float(q[1]), float(q[2]), float(q[3]), float(q[0])]}
+            else:
+                m = np.concatenate([quat_to_matrix(q), p[:, None]], axis=1)
+                frame[names[d]] = {"mDeviceToAbsoluteTracking": [[float(v) for v in row] for row in m],
+                                   "bPoseIsValid": True}
+        out.write(json.dumps(frame) + "\n")
+    Path(path).write_text(out.getvalue())
+
+
+# --------------------------------------------------------------------------------------------------
+# BVH whose joints are the tracked devices (parsing and writing through model/bvh.py)
+# --------------------------------------------------------------------------------------------------
+
+_BVH_NAMES = {"head": "Head", "left": "LeftController", "right": "RightController"}
+
+
+def bvh_devices(names: Sequence[str]) -> dict[str, int]:
+    """Joint index of each device among BVH joint names (Head/HMD, LeftHand/LeftController, ...).
+
+    Where several joints match (a full-body skeleton: LeftHand, LeftHandIndex1, ...) the shortest
+    name wins.
+    """
+    found: dict[str, int] = {}
+    for i, n in enumerate(names):
+        dev = device_of(name_tokens(n))
+        if dev and (dev not in found or len(n) < len(names[found[dev]])):
+            found[dev] = i
+    return found
+
+
+def read_bvh(path: str) -> RawRecording:
+    """Read a tracking BVH: global pose of the head and hand joints per frame (file axes/units)."""
+    path = str(path)
+    try:
+        from . import bvh as bvh_mod  # lazy: model.bvh currently pulls in torch through model.motion_io
+    except ImportError as e:
+        raise ImportError(f"{path}: reading BVH needs model.bvh, which could not be imported ({e})") from e
+    try:
+        b = bvh_mod.read_bvh(path)
+    except TrackingFormatError:
+        raise
+    except ValueError as e:  # BVHError: already "file: line n: ..."
+        raise TrackingFormatError(str(e).replace("\n", " ")) from None
+    found = bvh_devices(b.names)
+    missing = [d for d in DEVICES if d not in found]
+    if missing:
+        raise _err(path, f"no joint for {', '.join(missing)}; expected joints like Head/HMD, LeftHand/"
+                   f"LeftController, RightHand/RightController; found: {_list_names(b.names)}")
+    if b.num_frames < 1:
+        raise _err(path, "no frames in MOTION")
+    gpos, grot = bvh_mod.forward_kinematics(b)
+    times = np.arange(b.num_frames) * b.frame_time
+    rec = RawRecording(path=path, fmt="bvh", devices={}, time_key="Frame Time", time_units="s",
+                       default_convention="openxr")
+    for d in DEVICES:
+        j = found[d]
+        rec.devices[d] = RawDevice(times.copy(), gpos[:, j].copy(), matrix_to_quat(grot[:, j]),
+                                   np.ones(b.num_frames, dtype=bool), np.arange(b.num_frames) + 1)
+    return rec
+
+
+def write_bvh(path: str, rate_hz: float, poses: Mapping[str, tuple[np.ndarray, np.ndarray]], *,
+              units: str = "cm") -> None:
+    """Tracking BVH: a static ROOT TrackingOrigin with Head, LeftController, RightController children,
+    each with 6 channels (position, then Z X Y rotation) holding the device pose in file axes/units.
+
+    Written here (fixed layout, ZXY Euler) rather than through model/bvh.py's writer; read back with
+    model/bvh.py's parser like any BVH.
+    """
+    tip = {"m": 0.05, "cm": 5.0, "mm": 50.0}.get(units, 5.0)
+    chans = "CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation"
+    out = ["HIERARCHY", "ROOT TrackingOrigin", "{", "\tOFFSET 0 0 0", "\t" + chans]
+    for d in DEVICES:
+        out += [f"\tJOINT {_BVH_NAMES[d]}", "\t{", "\t\tOFFSET 0 0 0", "\t\t" + chans, "\t\tEnd Site", "\t\t{",
+                f"\t\t\tOFFSET 0 0 {-tip:g}", "\t\t}", "\t}"]
+    n = len(poses["head"][0])
+    out += ["}", "MOTION", f"Frames: {n}", f"Frame Time: {_fmt(1.0 / rate_hz)}"]
+    cols = [np.zeros((n, 6))]
+    for d in DEVICES:
+        cols.append(np.concatenate([poses[d][0], matrix_to_euler_zxy(quat_to_matrix(poses[d][1]))], axis=1))
+    data = np.concatenate(cols, axis=1)
+    out += [" ".join(_fmt(v) for v in row) for row in data]
+    Path(path).write_text("\n".join(out) + "\n")
