@@ -1,0 +1,330 @@
+"""Bandai Namco training data: BVH -> SMPL cache, deterministic splits, window sampler.
+
+    python -m model.dataset --src ~/.cache/mmd-data/Bandai-Namco-Research-Motiondataset-2 \\
+                            --cache ~/.cache/mmd-data/cache
+
+converts every take (BVH -> `retarget` -> 60 fps by time) into ``<cache>/takes/<stem>.npz``
+(float32, no pickle) holding
+    pose6d (N, 132)  local rotations in 6D (joint 0 = root orientation), the model's output
+    sparse (N, 54)   tracking input exactly as `model.features.sparse_from_motion` computes it over the
+                     whole take (a window cut at frame s > 0 keeps the true velocity s-1 -> s)
+    trans  (N, 3)    root translation (SMPL semantics), fps, content, style
+and ``<cache>/index.json`` (frames per take, failures with their message, timing). Takes that fail
+are reported and skipped; existing files are kept unless --force.
+
+Splits: 80/10/10 by take, stratified by the content label in the file name
+(``dataset-2_<content>_<style>_<nnn>``), ordered inside each content by a SHA-256 of the stem, so
+the split depends only on the names. Written to splits/bandai_{train,val,test}.txt.
+
+The data is CC BY-NC 4.0 (Bandai Namco Research Inc.): the cache and anything trained on it are
+non-commercial; never commit the cache.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import re
+import sys
+import time
+from pathlib import Path
+from typing import Iterator, Sequence
+
+import numpy as np
+import torch
+
+from . import features, skeleton
+from .motion import Motion
+from .motion_io import iter_motion_files, load_motion
+
+Tensor = torch.Tensor
+SPLITS_DIR = Path(__file__).resolve().parent.parent / "splits"
+SPLIT_NAMES = ("train", "val", "test")
+SPLIT_FRACTIONS = (0.8, 0.1, 0.1)
+SPLIT_SALT = "bandai-namco-2/v1"
+_NAME = re.compile(r"^dataset-2_(?P<content>[a-z]+(?:-[a-z]+)*)_(?P<style>[a-z]+)_(?P<number>\d+)$")
+CACHE_VERSION = 1
+
+
+# ----------------------------------------------------------------------------------------------
+# names and splits
+
+def parse_take_name(stem: str) -> tuple[str, str, int]:
+    """'dataset-2_walk-turn-left_normal_001' -> ('walk-turn-left', 'normal', 1)."""
+    m = _NAME.match(stem)
+    if not m:
+        raise ValueError(f"{stem}: take name is not dataset-2_<content>_<style>_<nnn>")
+    return m["content"], m["style"], int(m["number"])
+
+
+def make_splits(stems: Sequence[str], fractions: tuple[float, float, float] = SPLIT_FRACTIONS,
+                salt: str = SPLIT_SALT) -> dict[str, list[str]]:
+    """Deterministic split by take, stratified by content: per content, takes ordered by
+    sha256(salt + stem); the first round(n * val) go to val, the next round(n * test) to test."""
+    groups: dict[str, list[str]] = {}
+    for s in sorted(set(stems)):
+        groups.setdefault(parse_take_name(s)[0], []).append(s)
+    out: dict[str, list[str]] = {k: [] for k in SPLIT_NAMES}
+    for content in sorted(groups):
+        items = sorted(groups[content], key=lambda s: hashlib.sha256(f"{salt}/{s}".encode()).hexdigest())
+        n = len(items)
+        n_val = int(round(n * fractions[1]))
+        n_test = int(round(n * fractions[2]))
+        out["val"] += items[:n_val]
+        out["test"] += items[n_val:n_val + n_test]
+        out["train"] += items[n_val + n_test:]
+    return {k: sorted(v) for k, v in out.items()}
+
+
+def split_path(split: str, splits_dir: str | Path | None = None) -> Path:
+    """<splits_dir or splits/>/bandai_<split>.txt."""
+    return Path(splits_dir or SPLITS_DIR) / f"bandai_{split}.txt"
+
+
+def write_splits(splits: dict[str, list[str]], splits_dir: str | Path | None = None) -> list[Path]:
+    """Write one stem per line to <splits_dir>/bandai_<split>.txt."""
+    paths = []
+    for name, stems in splits.items():
+        p = split_path(name, splits_dir)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text("".join(f"{s}\n" for s in stems))
+        paths.append(p)
+    return paths
+
+
+def read_split(split: str | Path | Sequence[str], splits_dir: str | Path | None = None) -> list[str]:
+    """Stems of a split: 'train' / 'val' / 'test', a split file path, or a list of stems."""
+    if isinstance(split, (list, tuple)):
+        return list(split)
+    p = Path(split)
+    if not p.is_file():
+        p = split_path(str(split), splits_dir)
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: split file not found (run python -m model.dataset --write-splits)")
+    return [ln.strip() for ln in p.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+
+
+# ----------------------------------------------------------------------------------------------
+# cache
+
+def take_arrays(motion: Motion) -> dict[str, np.ndarray]:
+    """The cached arrays of one take (float32 pose6d / sparse / trans)."""
+    rest = skeleton.rest_joints(motion.gender if motion.gender in skeleton.GENDERS else "male", dtype=torch.float64)
+    local = motion.local_rot.float()
+    sparse = features.sparse_from_motion(local.double(), motion.trans.double(), rest)
+    return {
+        "pose6d": features.pose_to_6d(local).numpy().astype(np.float32),
+        "sparse": sparse.numpy().astype(np.float32),
+        "trans": motion.trans.numpy().astype(np.float32),
+        "fps": np.array(float(motion.fps)),
+    }
+
+
+def _source_files(src: str | Path | Sequence[str | Path]) -> list[Path]:
+    if isinstance(src, (str, Path)) and (Path(src).expanduser() / "data").is_dir():
+        src = Path(src).expanduser() / "data"
+    return [f for f in iter_motion_files(src) if f.suffix.lower() == ".bvh"]
+
+
+def build_cache(src: str | Path | Sequence[str | Path], cache_dir: str | Path, fps: float = 60.0,
+                force: bool = False, progress: bool = True, joint_map=None) -> dict:
+    """Convert every BVH under `src` (a dataset root with data/, a folder, or files) into the cache.
+
+    Returns the index (also written to <cache_dir>/index.json): takes {stem: {frames, content,
+    style}}, failed {stem: message}, seconds.
+    """
+    from tqdm import tqdm
+
+    cache_dir = Path(cache_dir).expanduser()
+    takes_dir = cache_dir / "takes"
+    takes_dir.mkdir(parents=True, exist_ok=True)
+    files = _source_files(src)
+    t0 = time.time()
+    index = {"version": CACHE_VERSION, "fps": fps, "source": str(src) if isinstance(src, (str, Path)) else "files",
+             "takes": {}, "failed": {}}
+    bar = tqdm(files, desc="converting", unit="take", disable=not progress, dynamic_ncols=True)
+    for f in bar:
+        stem = f.stem
+        out = takes_dir / f"{stem}.npz"
+        try:
+            try:
+                content, style, _ = parse_take_name(stem)
+            except ValueError:
+                content, style = "", ""
+            if out.is_file() and not force:
+                with np.load(out, allow_pickle=False) as z:
+                    frames = int(z["pose6d"].shape[0])
+            else:
+                motion = load_motion(f, joint_map=joint_map, fps=fps)
+                arrays = take_arrays(motion)
+                tmp = out.with_name(out.stem + ".tmp.npz")
+                np.savez(tmp, content=np.array(content), style=np.array(style), **arrays)
+                tmp.replace(out)
+                frames = int(arrays["pose6d"].shape[0])
+            index["takes"][stem] = {"frames": frames, "content": content, "style": style}
+        except Exception as e:  # noqa: BLE001 - a bad take is reported and skipped, never fatal
+            index["failed"][stem] = f"{type(e).__name__}: {e}"
+            bar.write(f"FAILED {f}: {e}")
+    index["seconds"] = round(time.time() - t0, 1)
+    index["frames"] = sum(t["frames"] for t in index["takes"].values())
+    (cache_dir / "index.json").write_text(json.dumps(index, indent=1, sort_keys=True))
+    return index
+
+
+def load_take(cache_dir: str | Path, stem: str) -> dict[str, np.ndarray]:
+    """The cached arrays of one take."""
+    p = Path(cache_dir).expanduser() / "takes" / f"{stem}.npz"
+    with np.load(p, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def load_split_motions(cache_dir: str | Path, split: str | Path | Sequence[str] = "test",
+                       splits_dir: str | Path | None = None) -> list[Motion]:
+    """Every cached take of a split as a `Motion` (for evaluation); takes missing from the cache are skipped."""
+    out = []
+    for stem in read_split(split, splits_dir):
+        p = Path(cache_dir).expanduser() / "takes" / f"{stem}.npz"
+        if not p.is_file():
+            continue
+        t = load_take(cache_dir, stem)
+        local = features.pose_from_6d(torch.from_numpy(t["pose6d"]))
+        out.append(Motion(local_rot=local, trans=torch.from_numpy(t["trans"]), fps=float(t["fps"]),
+                          gender="male", source=stem,
+                          meta={"content": str(t["content"]), "style": str(t["style"])}))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# window sampler
+
+def yaw_matrices(angles: Tensor) -> Tensor:
+    """(B,) radians -> (B, 3, 3) rotations about world Z."""
+    c, s = torch.cos(angles), torch.sin(angles)
+    z, o = torch.zeros_like(c), torch.ones_like(c)
+    return torch.stack([c, -s, z, s, c, z, z, z, o], -1).reshape(angles.shape + (3, 3))
+
+
+def augment_batch(sparse: Tensor, pose6d: Tensor, yaw: Tensor, shift: Tensor) -> tuple[Tensor, Tensor]:
+    """Turn whole windows about world Z by `yaw` (B, 3, 3) and move them by `shift` (B, 3).
+
+    Global rotations (6D columns), positions and position velocities turn; rotational velocities
+    R(t-1)^T R(t) are yaw-invariant; of the pose only the root orientation (first 6 values) turns.
+    """
+    b, w = sparse.shape[:2]
+    yt = yaw.transpose(1, 2).to(sparse.dtype)
+
+    def turn(x: Tensor, k: int) -> Tensor:  # (B, W, 3k) of 3-vectors -> turned
+        return torch.bmm(x.reshape(b, w * k, 3), yt).reshape(b, w, 3 * k)
+
+    sp = torch.cat([turn(sparse[..., 0:18], 6), sparse[..., 18:36],
+                    (turn(sparse[..., 36:45], 3).reshape(b, w, 3, 3) + shift[:, None, None, :].to(sparse.dtype)).reshape(b, w, 9),
+                    turn(sparse[..., 45:54], 3)], dim=-1)
+    po = torch.cat([turn(pose6d[..., 0:6], 2), pose6d[..., 6:]], dim=-1)
+    return sp, po
+
+
+class WindowSampler:
+    """Random training windows from the cached takes of a split.
+
+    Each batch is (sparse (B, window, 54), pose6d (B, window, 132)) float32. Window starts are drawn
+    uniformly (with replacement) over every start that fits inside a take, so every frame of the
+    split is equally likely to be sampled except within `window` frames of a take's ends; takes
+    shorter than `window` are skipped (counted in `skipped_short`). With `augment`, each window gets
+    a random yaw about world Z in [0, 2 pi) and a random horizontal shift in [-shift_range,
+    shift_range]^2 metres (see `augment_batch`). Iterating yields one epoch (len(self) batches).
+    """
+
+    def __init__(self, cache_dir: str | Path, split: str | Path | Sequence[str] = "train", window: int = 96,
+                 batch: int = 64, seed: int = 0, augment: bool = True, splits_dir: str | Path | None = None,
+                 shift_range: float = 1.0) -> None:
+        if window < 1 or batch < 1:
+            raise ValueError(f"window and batch must be positive, got window={window}, batch={batch}")
+        self.window, self.batch, self.augment, self.shift_range = window, batch, augment, float(shift_range)
+        stems = read_split(split, splits_dir)
+        sparse, pose, starts = [], [], []
+        self.missing: list[str] = []
+        self.skipped_short: list[str] = []
+        self.stems: list[str] = []
+        offset = 0
+        for stem in stems:
+            p = Path(cache_dir).expanduser() / "takes" / f"{stem}.npz"
+            if not p.is_file():
+                self.missing.append(stem)
+                continue
+            with np.load(p, allow_pickle=False) as z:
+                s, q = z["sparse"], z["pose6d"]
+            n = s.shape[0]
+            if n < window:
+                self.skipped_short.append(stem)
+                continue
+            sparse.append(s)
+            pose.append(q)
+            starts.append(np.arange(offset, offset + n - window + 1))
+            self.stems.append(stem)
+            offset += n
+        if not sparse:
+            raise ValueError(f"{cache_dir}: no cached take of split {split!r} has {window} frames "
+                             f"({len(self.missing)} missing, {len(self.skipped_short)} too short)")
+        self.sparse = torch.from_numpy(np.concatenate(sparse))
+        self.pose6d = torch.from_numpy(np.concatenate(pose))
+        self.starts = torch.from_numpy(np.concatenate(starts))
+        self.generator = torch.Generator().manual_seed(seed)
+        self._steps = torch.arange(window)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.sparse.shape[0])
+
+    def __len__(self) -> int:
+        return max(1, int(self.starts.numel()) // self.batch)
+
+    def sample(self) -> tuple[Tensor, Tensor]:
+        """One batch (sparse (B, W, 54), pose6d (B, W, 132))."""
+        pick = torch.randint(0, self.starts.numel(), (self.batch,), generator=self.generator)
+        idx = self.starts[pick][:, None] + self._steps[None, :]
+        sparse, pose = self.sparse[idx], self.pose6d[idx]
+        if self.augment:
+            yaw = yaw_matrices(torch.rand(self.batch, generator=self.generator) * (2 * math.pi))
+            shift = torch.zeros(self.batch, 3)
+            shift[:, :2] = (torch.rand(self.batch, 2, generator=self.generator) * 2 - 1) * self.shift_range
+            sparse, pose = augment_batch(sparse, pose, yaw, shift)
+        return sparse, pose
+
+    def __iter__(self) -> Iterator[tuple[Tensor, Tensor]]:
+        for _ in range(len(self)):
+            yield self.sample()
+
+
+# ----------------------------------------------------------------------------------------------
+# CLI
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI: write the splits if needed, then build the cache."""
+    ap = argparse.ArgumentParser(prog="python -m model.dataset", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--src", type=Path, default=Path("~/.cache/mmd-data/Bandai-Namco-Research-Motiondataset-2"))
+    ap.add_argument("--cache", type=Path, default=Path("~/.cache/mmd-data/cache"))
+    ap.add_argument("--fps", type=float, default=60.0)
+    ap.add_argument("--force", action="store_true", help="re-convert takes already in the cache")
+    ap.add_argument("--write-splits", action="store_true", help="(re)write splits/bandai_*.txt from the source names")
+    ap.add_argument("--splits-only", action="store_true", help="only write the splits")
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    src = args.src.expanduser()
+    if args.write_splits or args.splits_only or not split_path("train").is_file():
+        stems = [f.stem for f in _source_files(src)]
+        paths = write_splits(make_splits(stems))
+        print("wrote " + ", ".join(f"{p} ({len(read_split(p))})" for p in paths))
+        if args.splits_only:
+            return 0
+    index = build_cache(src, args.cache, fps=args.fps, force=args.force, progress=not args.no_progress)
+    print(f"{len(index['takes'])} takes, {index['frames']} frames at {args.fps:g} fps in {index['seconds']} s "
+          f"-> {args.cache.expanduser()}; {len(index['failed'])} failed")
+    for stem, msg in index["failed"].items():
+        print(f"  FAILED {stem}: {msg}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
