@@ -1,0 +1,35 @@
+"""MMD for Blender: full-body SMPL animation from a VR recording (head + two controllers).
+
+The Blender layer is thin: operators, panels, properties and preferences live in their own modules;
+formats and math are in the ``model`` package (vendored inside the built extension). Nothing here runs
+at import time, so ``python -m mmd_blender.package`` works without bpy.
+"""
+from __future__ import annotations
+
+import importlib
+
+_MODULES = ("preferences", "properties", "ops_prefs", "ops_import", "ops_run", "panels")
+_cli_handle = None
+
+
+def register() -> None:
+    global _cli_handle
+    import bpy
+
+    from . import cli, preferences
+
+    for name in _MODULES:
+        importlib.import_module(f"{__package__}.{name}").register()
+    preferences.activate_paths()
+    _cli_handle = bpy.utils.register_cli_command("mmd_convert", cli.main)
+
+
+def unregister() -> None:
+    global _cli_handle
+    import bpy
+
+    if _cli_handle is not None:
+        bpy.utils.unregister_cli_command(_cli_handle)
+        _cli_handle = None
+    for name in reversed(_MODULES):
+        importlib.import_module(f"{__package__}.{name}").unregister()

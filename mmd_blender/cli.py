@@ -1,0 +1,256 @@
+"""Headless batch conversion: ``blender -b -c mmd_convert INPUTS... -o OUTDIR [options]``.
+
+Each input (tracking file, AMASS .npz, or a folder of them) becomes a fresh scene with the input empties
+and a keyed SMPL armature, exported to the chosen formats. A failing file is reported in one line and
+skipped; a summary table closes the run; the exit status is non-zero if any file failed.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+EXPORTS = ("blend", "fbx", "bvh", "npz")
+
+
+@dataclass
+class Row:
+    """One input's line in the summary."""
+
+    path: Path
+    ok: bool = False
+    frames: int = 0
+    seconds: float = 0.0
+    outputs: list[str] = field(default_factory=list)
+    error: str = ""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="blender -b -c mmd_convert",
+        description="Convert VR recordings (head + 2 controllers) into full-body SMPL animation with MMD.")
+    p.add_argument("inputs", nargs="+", help="tracking files (.csv .tsv .jsonl .bvh), AMASS .npz, or folders")
+    p.add_argument("-o", "--output", required=True, help="output folder (created if missing)")
+    p.add_argument("--export", default="blend", help=f"comma-separated formats from {','.join(EXPORTS)}")
+    p.add_argument("--fps", type=float, default=None, help="output frame rate (default: the model's, 60)")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda")
+    p.add_argument("--steps", type=int, default=None, help="diffusion steps (default: the model's)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--overlap", type=int, default=None, help="window overlap in frames (default: the model's)")
+    p.add_argument("--weights", default=None, help="weights .safetensors (default: the bundled ones)")
+    p.add_argument("--convention", default="auto", help="tracking axes: auto, unity, openxr, blender, blender_xr")
+    p.add_argument("--units", default="auto", help="tracking units: auto, m, cm, mm")
+    p.add_argument("--time-units", default="auto", help="tracking time: auto, s, ms, us, ns, frames")
+    p.add_argument("--offsets", default="none", help="device -> joint offsets: none, quest, index")
+    p.add_argument("--no-mesh", action="store_true", help="armature only, no proxy body mesh")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    return p
+
+
+def parse_exports(text: str) -> list[str]:
+    fmts = [f.strip().lower().lstrip(".") for f in text.split(",") if f.strip()]
+    bad = [f for f in fmts if f not in EXPORTS]
+    if bad or not fmts:
+        raise ValueError(f"unknown export format(s) {', '.join(bad) or '(none)'}; choose from {', '.join(EXPORTS)}")
+    return list(dict.fromkeys(fmts))
+
+
+def main(argv: list[str]) -> int:
+    """The mmd_convert command; returns the process exit status."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        exports = parse_exports(args.export)
+    except SystemExit as ex:  # argparse already printed the message / help
+        return int(ex.code or 0)
+    except ValueError as ex:
+        print(f"mmd_convert: error: {ex}", file=sys.stderr)
+        return 2
+
+    from . import deps, pipeline
+
+    try:
+        deps.require_torch()
+        fps = float(args.fps) if args.fps else pipeline.MODEL_FPS
+        if fps <= 0:
+            raise ValueError(f"--fps must be positive, got {args.fps}")
+        rec = pipeline.reconstructor(args.weights, args.device)
+    except Exception as ex:
+        print(f"mmd_convert: error: {pipeline.error_line(ex)}", file=sys.stderr)
+        return 1
+
+    tracking_options = {"convention": args.convention, "units": args.units, "time_units": args.time_units,
+                        "offsets": args.offsets}
+    out_dir = Path(args.output)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    files = pipeline.expand_inputs(args.inputs)
+    rows: list[Row] = []
+    if not files:
+        print("mmd_convert: error: no input files found", file=sys.stderr)
+        return 1
+    bars = _Bars(enabled=not args.quiet, total=len(files))
+    used: set[str] = set()
+    for path in files:
+        row = Row(path)
+        rows.append(row)
+        stem = _unique_stem(path.stem, used)
+        t0 = time.perf_counter()
+        try:
+            row.frames, row.outputs = convert_one(path, out_dir, stem, rec, exports=exports, fps=fps,
+                                                  steps=args.steps, seed=args.seed, overlap=args.overlap,
+                                                  mesh=not args.no_mesh, progress=bars.step,
+                                                  tracking_options=tracking_options)
+            row.ok = True
+        except Exception as ex:
+            row.error = pipeline.error_line(ex, path)
+            bars.write(f"error: {row.error}")
+            if not pipeline.is_expected_error(ex):
+                traceback.print_exception(ex)
+        row.seconds = time.perf_counter() - t0
+        bars.file_done()
+    bars.close()
+    print(summary_table(rows))
+    return 0 if all(r.ok for r in rows) else 1
+
+
+def convert_one(path: Path, out_dir: Path, stem: str, rec, *, exports: list[str], fps: float,
+                steps: int | None, seed: int, overlap: int | None, mesh: bool = True,
+                progress: Callable[[int, int], None] | None = None,
+                tracking_options: dict[str, str] | None = None) -> tuple[int, list[str]]:
+    """One input -> a fresh scene -> exported files; returns (output frames, written paths)."""
+    import bpy
+
+    from . import deps, pipeline, rig, takes
+
+    take = pipeline.load_any_take(path, **(tracking_options or {}))
+    result = pipeline.reconstruct(take, rec, steps=steps, seed=seed, overlap=overlap, progress=progress)
+    scene = _fresh_scene(fps)
+    takes.add_take(scene, take, frame_start=scene.frame_start)
+    obj, _action = rig.add_result(scene, result, name=stem, frame_start=scene.frame_start, proxy_mesh=mesh)
+    out_frames = int(scene.frame_end - scene.frame_start + 1)
+    written = []
+    for fmt in exports:
+        target = out_dir / f"{stem}.{fmt}"
+        if target.resolve() == path.resolve():
+            raise ValueError(f"exporting {fmt} into {out_dir} would overwrite the input; choose another -o")
+        if fmt == "blend":
+            bpy.ops.wm.save_as_mainfile(filepath=str(target), copy=True, check_existing=False)
+        elif fmt == "fbx":
+            _export_fbx(target, obj)
+        elif fmt == "bvh":
+            _export_bvh(target, pipeline.resample_result(result, fps))
+        elif fmt == "npz":
+            motion = pipeline.result_motion(pipeline.resample_result(result, fps))
+            deps.model_module("amass").write_amass(target, motion)
+        written.append(str(target))
+    return out_frames, written
+
+
+def _fresh_scene(fps: float):
+    """An empty file whose scene runs at fps (integer rates exactly, others through fps_base)."""
+    import bpy
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    whole = max(1, round(fps))
+    scene.render.fps = whole
+    scene.render.fps_base = whole / fps
+    scene.frame_start = scene.frame_current = scene.frame_end = 1
+    return scene
+
+
+def _ensure_addon(module: str) -> None:
+    import addon_utils
+
+    if not addon_utils.check(module)[1]:
+        addon_utils.enable(module, default_set=False, handle_error=None)
+
+
+def _export_fbx(target: Path, obj) -> None:
+    import bpy
+
+    _ensure_addon("io_scene_fbx")
+    bpy.ops.export_scene.fbx(filepath=str(target), object_types={"ARMATURE", "MESH"}, bake_anim=True,
+                             add_leaf_bones=False, bake_anim_use_all_actions=False, bake_anim_use_nla_strips=False,
+                             axis_forward="-Z", axis_up="Y")
+
+
+def _export_bvh(target: Path, result) -> None:
+    from . import deps, pipeline
+
+    bvh = deps.model_module("convert").motion_to_bvh(result.local_rot, result.trans, result.fps)
+    deps.model_module("bvh").write_bvh(target, bvh)
+
+
+def _unique_stem(stem: str, used: set[str]) -> str:
+    name, k = stem, 2
+    while name in used:
+        name = f"{stem}_{k}"
+        k += 1
+    used.add(name)
+    return name
+
+
+def summary_table(rows: list[Row]) -> str:
+    """A plain-text table: one line per input, then the totals."""
+    head = ("file", "status", "frames", "time", "result")
+    lines = [head]
+    for r in rows:
+        lines.append((r.path.name, "ok" if r.ok else "FAILED", str(r.frames) if r.ok else "-", f"{r.seconds:.1f}s",
+                      ", ".join(Path(o).name for o in r.outputs) if r.ok else r.error))
+    widths = [max(len(line[i]) for line in lines) for i in range(4)]
+    out = []
+    for i, line in enumerate(lines):
+        out.append("  ".join(line[c].ljust(widths[c]) for c in range(4)) + "  " + line[4])
+        if i == 0:
+            out.append("-" * (sum(widths) + 8 + len(head[4])))
+    ok = sum(r.ok for r in rows)
+    out.append(f"{ok} converted, {len(rows) - ok} failed")
+    return "\n".join(out)
+
+
+class _Bars:
+    """tqdm progress (files, and diffusion steps of the current file); plain prints without tqdm."""
+
+    def __init__(self, enabled: bool, total: int) -> None:
+        self._tqdm = None
+        self._files = None
+        self._steps = None
+        if enabled:
+            try:
+                from tqdm import tqdm
+                self._tqdm = tqdm
+                self._files = tqdm(total=total, desc="files", unit="file", position=0, file=sys.stderr)
+            except ImportError:
+                pass
+
+    def step(self, done: int, total: int) -> None:
+        if self._tqdm is None:
+            return
+        if self._steps is None:
+            self._steps = self._tqdm(total=total, desc="steps", unit="step", position=1, leave=False,
+                                     file=sys.stderr)
+        self._steps.total = total
+        self._steps.n = done
+        self._steps.refresh()
+
+    def file_done(self) -> None:
+        if self._steps is not None:
+            self._steps.close()
+            self._steps = None
+        if self._files is not None:
+            self._files.update(1)
+
+    def write(self, text: str) -> None:
+        if self._tqdm is not None:
+            self._tqdm.write(text, file=sys.stderr)
+        else:
+            print(text, file=sys.stderr)
+
+    def close(self) -> None:
+        if self._files is not None:
+            self._files.close()

@@ -1,0 +1,273 @@
+"""The steps every front end shares (operators, the headless batch command, the demo), without bpy.
+
+A *take* is one input recording as the extension keeps it: per-frame world transforms of the SMPL head
+and wrist joints (Blender Z-up metres; what the model sees and what the empties show), the raw device
+poses and device->joint offsets they came from (so a T-pose calibration can redo the offsets), its
+frame rate and its source. A *result* is the reconstructed SMPL motion.
+"""
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import deps
+
+TRACKING_SUFFIXES = (".csv", ".tsv", ".txt", ".jsonl", ".json", ".bvh")
+MOTION_SUFFIXES = (".npz",)
+INPUT_SUFFIXES = TRACKING_SUFFIXES + MOTION_SUFFIXES
+MODEL_FPS = 60.0  # the rate the model runs at (Reconstructor.fps); takes are made at it
+
+Progress = Callable[[int, int], None]
+
+
+@dataclass
+class Take:
+    """One input recording, ready for the model."""
+
+    name: str
+    source: str
+    fps: float
+    joints: np.ndarray                # (N, 3, 4, 4) head, left wrist, right wrist joint world transforms
+    devices: np.ndarray | None = None  # (N, 3, 4, 4) device poses before offsets (None: ground truth)
+    offsets: dict | None = None        # model.tracking.Offsets.to_dict() turning devices into joints
+    kind: str = "tracking"             # or "ground_truth" (benchmark mode: input synthesised by FK)
+    warnings: list[str] = field(default_factory=list)
+    ground_truth: Any = None           # model.motion.Motion in benchmark mode
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.joints.shape[0])
+
+    @property
+    def duration(self) -> float:
+        return (self.num_frames - 1) / self.fps
+
+    def sparse(self) -> Any:
+        """(N, 54) float32 torch tensor: the model input (model.features.sparse_from_globals)."""
+        torch = deps.require_torch()
+        features = deps.model_module("features")
+        m = torch.from_numpy(np.ascontiguousarray(self.joints, dtype=np.float64))
+        return features.sparse_from_globals(m[..., :3, :3], m[..., :3, 3]).float()
+
+
+@dataclass
+class Result:
+    """Reconstructed motion, AMASS world frame (torch tensors on the CPU)."""
+
+    local_rot: Any  # (N, 22, 3, 3)
+    trans: Any      # (N, 3)
+    fps: float
+    name: str
+
+
+def _stack(trk: Any) -> np.ndarray:
+    return np.stack([np.asarray(trk.head), np.asarray(trk.left), np.asarray(trk.right)], axis=1).astype(np.float64)
+
+
+def take_from_raw(raw: Any, offsets: Any, name: str, source: str) -> Take:
+    """Device poses (a model.tracking.Tracking loaded with offsets="none") + offsets -> Take."""
+    tracking = deps.model_module("tracking")
+    off = offsets if isinstance(offsets, tracking.Offsets) else (
+        tracking.offset_preset(offsets) if isinstance(offsets, str) else tracking.Offsets.from_dict(offsets))
+    joints = tracking.apply_offsets(raw, off)
+    warnings = list(getattr(raw, "warnings", ()) or ()) + list(off.notes)
+    return Take(name=name, source=source, fps=float(raw.fps), joints=_stack(joints), devices=_stack(raw),
+                offsets=off.to_dict(), warnings=warnings)
+
+
+def load_tracking_take(path: str | Path, *, offsets: Any = "none", **options: Any) -> Take:
+    """A tracking file (CSV/TSV/JSONL/BVH) -> Take; options go to model.tracking.load_tracking."""
+    deps.require_torch()
+    path = Path(path)
+    tracking = deps.model_module("tracking")
+    opts = {k: v for k, v in options.items() if v is not None}
+    opts.setdefault("fps", MODEL_FPS)
+    raw = tracking.load_tracking(path, offsets="none", **opts)
+    return take_from_raw(raw, offsets, path.stem, str(path))
+
+
+def take_from_matrices(times: np.ndarray, head: np.ndarray, left: np.ndarray, right: np.ndarray, *,
+                       name: str, source: str, offsets: str = "none", convention: str = "blender") -> Take:
+    """Device world matrices sampled from scene objects (Blender world, metres) -> Take at the model rate."""
+    deps.require_torch()
+    tracking = deps.model_module("tracking")
+    raw = tracking.tracking_from_matrices(np.asarray(times, dtype=np.float64), head, left, right,
+                                          convention=convention, units="m", offsets="none", fps=MODEL_FPS,
+                                          source=source)
+    return take_from_raw(raw, offsets, name, source)
+
+
+def take_from_motion(motion: Any, name: str, source: str) -> Take:
+    """Benchmark mode: a full-body SMPL motion -> Take whose input is the FK of head and wrists."""
+    torch = deps.require_torch()
+    skeleton = deps.model_module("skeleton")
+    gender = motion.gender if motion.gender in skeleton.GENDERS else "male"
+    rest = skeleton.rest_joints(gender, dtype=torch.float64)
+    local_rot, trans = motion.local_rot.double(), motion.trans.double()
+    if abs(float(motion.fps) - MODEL_FPS) > 1e-6:
+        local_rot, trans = deps.model_module("convert").resample(local_rot, trans, float(motion.fps), MODEL_FPS)
+        motion = deps.model_module("motion").Motion(local_rot, trans, MODEL_FPS, gender=motion.gender,
+                                                     betas=motion.betas, source=motion.source, meta=motion.meta)
+    pos, rot = skeleton.forward_kinematics(local_rot, trans, rest)
+    idx = list(skeleton.SPARSE_JOINTS)
+    mats = np.zeros((pos.shape[0], 3, 4, 4))
+    mats[..., :3, :3] = rot[:, idx].numpy()
+    mats[..., :3, 3] = pos[:, idx].numpy()
+    mats[..., 3, 3] = 1.0
+    return Take(name=name, source=source, fps=float(motion.fps), joints=mats, kind="ground_truth",
+                ground_truth=motion)
+
+
+def load_motion_take(path: str | Path, fps: float = MODEL_FPS) -> Take:
+    """AMASS .npz (or a full-body BVH) ground truth -> benchmark-mode Take."""
+    deps.require_torch()
+    path = Path(path)
+    motion = deps.model_module("motion_io").load_motion(path, fps=fps)
+    return take_from_motion(motion, path.stem, str(path))
+
+
+def load_any_take(path: str | Path, **tracking_options: Any) -> Take:
+    """What the batch command does with one input: .npz -> ground truth, else tracking.
+
+    A .bvh is read as tracking first and, if that fails, as a full-body motion.
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if not path.is_file():
+        raise FileNotFoundError(2, "No such file", str(path))
+    if suffix in MOTION_SUFFIXES:
+        return load_motion_take(path)
+    if suffix not in TRACKING_SUFFIXES:
+        raise ValueError(f"{path.name}: unsupported file type {suffix or '(none)'} "
+                         f"(expected one of {', '.join(INPUT_SUFFIXES)})")
+    try:
+        return load_tracking_take(path, **tracking_options)
+    except ValueError as tracking_error:
+        if suffix != ".bvh":
+            raise
+        try:
+            return load_motion_take(path)
+        except ValueError:
+            raise tracking_error from None
+
+
+def expand_inputs(inputs: list[str]) -> list[Path]:
+    """Files as given, folders expanded (sorted) to the supported files directly inside them."""
+    out: list[Path] = []
+    for s in inputs:
+        p = Path(s)
+        if p.is_dir():
+            out += sorted(c for c in p.iterdir() if c.is_file() and c.suffix.lower() in INPUT_SUFFIXES)
+        else:
+            out.append(p)
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# Model
+
+_RECONSTRUCTORS: dict[tuple[str, str], Any] = {}
+_LOCK = threading.Lock()
+
+
+def resolve_device(device: str) -> str:
+    """UI enum value (AUTO/CPU/CUDA/...) or a torch device string -> what Reconstructor takes."""
+    d = (device or "auto").lower()
+    if d in ("auto", "prefs", ""):
+        return "auto"
+    if d != "cpu":
+        avail = deps.available_devices()
+        if not any(a == d or a.startswith(d + ":") or d.startswith(a) for a in avail):
+            raise ValueError(f"device {device!r} is not available here (available: {', '.join(avail)})")
+    return d
+
+
+def reconstructor(weights: str | Path | None = None, device: str = "auto") -> Any:
+    """A model.inference.Reconstructor, cached per (weights, device) so weights load once per session."""
+    deps.require_torch()
+    inference = deps.model_module("inference")
+    if weights in (None, ""):
+        weights = deps.bundled_weights()
+    if weights is not None and not Path(weights).is_file():
+        raise FileNotFoundError(2, "weights file not found", str(weights))
+    dev = resolve_device(device)
+    key = (str(weights or ""), dev)
+    with _LOCK:
+        rec = _RECONSTRUCTORS.get(key)
+        if rec is None:
+            rec = inference.Reconstructor(weights, device=dev)
+            _RECONSTRUCTORS[key] = rec
+    return rec
+
+
+def clear_cache() -> None:
+    with _LOCK:
+        _RECONSTRUCTORS.clear()
+
+
+def cancelled_type() -> type[BaseException]:
+    """model.inference.Cancelled (the exception a cancelled run raises)."""
+    return deps.model_module("inference").Cancelled
+
+
+def calibrate_take(take: Take, frame_index: int) -> Take:
+    """New offsets from a T-pose at frame_index (model.tracking.calibrate_from_tpose), applied to the devices."""
+    deps.require_torch()
+    tracking = deps.model_module("tracking")
+    if take.devices is None:
+        raise ValueError(f"{take.name}: a ground-truth take has no device poses to calibrate")
+    if not 0 <= frame_index < take.num_frames:
+        raise ValueError(f"{take.name}: frame {frame_index} is outside the take (0..{take.num_frames - 1})")
+    d = take.devices
+    raw = tracking.Tracking(times=np.arange(take.num_frames) / take.fps, head=d[:, 0], left=d[:, 1],
+                            right=d[:, 2], fps=take.fps, source=take.source)
+    offsets = tracking.calibrate_from_tpose(raw, frame_index)
+    return take_from_raw(raw, offsets, take.name, take.source)
+
+
+def reconstruct(take: Take, rec: Any, *, steps: int | None = None, seed: int = 0, overlap: int | None = None,
+                progress: Progress | None = None, cancel: threading.Event | None = None) -> Result:
+    """Run the model on a take; raises model.inference.Cancelled when ``cancel`` gets set."""
+    deps.require_torch()
+    if abs(float(take.fps) - float(rec.fps)) > 1e-6:
+        raise ValueError(f"{take.name}: input is {take.fps:g} fps but the model expects {rec.fps:g} fps")
+    out = rec.run(take.sparse(), steps=steps, seed=seed, overlap=overlap, progress=progress, cancel=cancel)
+    return Result(out.local_rot.detach().cpu(), out.trans.detach().cpu(), float(out.fps), take.name)
+
+
+def resample_result(result: Result, fps: float) -> Result:
+    """The result by time at another frame rate (the scene's)."""
+    convert = deps.model_module("convert")
+    rot, trans = convert.resample(result.local_rot, result.trans, result.fps, fps)
+    return Result(rot, trans, float(fps), result.name)
+
+
+def result_motion(result: Result) -> Any:
+    """Result -> model.motion.Motion (for the npz / BVH writers)."""
+    return deps.model_module("motion").Motion(result.local_rot, result.trans, result.fps, source=result.name)
+
+
+# --------------------------------------------------------------------------------------------------
+# Errors
+
+def error_line(ex: BaseException, path: str | Path | None = None) -> str:
+    """An exception as one readable line (no traceback), prefixed with the file name when it lacks it."""
+    if isinstance(ex, FileNotFoundError) and ex.filename:
+        text = f"file not found: {ex.filename}"
+    else:
+        text = " ".join(str(ex).split()) or type(ex).__name__
+    if path is not None and not isinstance(ex, deps.MissingTorch):  # that one is not about the file
+        name = Path(path).name
+        if name and name not in text:
+            text = f"{name}: {text}"
+    return text
+
+
+def is_expected_error(ex: BaseException) -> bool:
+    """Bad input or environment (one line is the whole story) rather than a bug (worth a traceback)."""
+    return isinstance(ex, (ValueError, OSError, KeyError, deps.MissingTorch, ImportError))

@@ -1,0 +1,119 @@
+"""Add-on preferences: PyTorch status and installation, device, custom weights."""
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import bpy
+
+from . import deps
+
+ADDON_ID = __package__
+DEVICE_ITEMS = [
+    ("AUTO", "Auto", "CUDA when available, else CPU"),
+    ("CPU", "CPU", "Run the model on the CPU"),
+    ("CUDA", "CUDA", "Run the model on an NVIDIA GPU"),
+]
+VARIANT_ITEMS = [
+    ("CPU", "CPU only", "PyTorch's CPU wheels (about 200 MB download)"),
+    ("DEFAULT", "Default (PyPI)", "PyPI's default build: includes CUDA on Linux (several GB download)"),
+]
+
+
+def owned_site_packages(create: bool = False) -> Path:
+    """The folder the extension owns for pip-installed packages (created when asked to)."""
+    try:
+        return Path(bpy.utils.extension_path_user(ADDON_ID, path="site-packages", create=create))
+    except ValueError:  # registered from a development checkout, not as an extension
+        return Path(bpy.utils.user_resource("SCRIPTS", path="mmd_blender/site-packages", create=create))
+
+
+def _torch_path_update(self: "MMDPreferences", _context: bpy.types.Context) -> None:
+    activate_paths(self)
+
+
+def activate_paths(prefs: "MMDPreferences | None" = None) -> list[str]:
+    """Put the owned site-packages and the user's extra path on sys.path; returns what was added."""
+    added = []
+    owned = owned_site_packages()
+    if owned.is_dir() and deps.add_to_sys_path(owned):
+        added.append(str(owned))
+    prefs = prefs if prefs is not None else get_prefs()
+    if prefs is not None and prefs.torch_path:
+        sp = deps.site_packages_of(bpy.path.abspath(prefs.torch_path))
+        if sp is not None and deps.add_to_sys_path(sp):
+            added.append(str(sp))
+    return added
+
+
+class MMDPreferences(bpy.types.AddonPreferences):
+    bl_idname = ADDON_ID
+
+    device: bpy.props.EnumProperty(name="Device", items=DEVICE_ITEMS, default="AUTO",
+                                   description="Where the model runs")
+    torch_path: bpy.props.StringProperty(
+        name="Existing PyTorch", subtype="DIR_PATH", update=_torch_path_update,
+        description="A site-packages folder or virtual environment that has torch for this Python version")
+    torch_variant: bpy.props.EnumProperty(name="Build", items=VARIANT_ITEMS, default="CPU",
+                                          description="Which PyTorch build Install PyTorch downloads")
+    weights: bpy.props.StringProperty(name="Weights", subtype="FILE_PATH",
+                                      description="Custom .safetensors weights (empty: the bundled ones)")
+
+    def draw(self, context: bpy.types.Context) -> None:
+        layout = self.layout
+        info = deps.torch_info()
+        box = layout.box()
+        if info.available:
+            box.label(text=f"PyTorch {info.version} found ({info.location})", icon="CHECKMARK")
+        else:
+            box.label(text="PyTorch is not installed: the model cannot run", icon="ERROR")
+        row = box.row()
+        row.prop(self, "torch_variant")
+        row.operator("mmd.install_torch", icon="IMPORT")
+        box.label(text=f"Installs into {owned_site_packages()}")
+        box.prop(self, "torch_path")
+        col = layout.column()
+        col.prop(self, "device")
+        if "torch" in sys.modules:
+            col.label(text="Available: " + ", ".join(deps.available_devices()))
+        else:
+            col.operator("mmd.check_torch", icon="VIEWZOOM")
+        col.prop(self, "weights")
+        layout.label(text="Code: MIT. Bundled weights: CC BY-NC 4.0 (non-commercial use only)", icon="INFO")
+
+
+@dataclass(frozen=True)
+class Settings:
+    """The preferences as plain values, with defaults when the add-on is not registered as an extension."""
+
+    device: str = "AUTO"
+    weights: str = ""
+    torch_variant: str = "CPU"
+
+
+def get_prefs(context: bpy.types.Context | None = None) -> MMDPreferences | None:
+    context = context or bpy.context
+    addon = context.preferences.addons.get(ADDON_ID)
+    return addon.preferences if addon is not None else None
+
+
+def settings(context: bpy.types.Context | None = None) -> Settings:
+    p = get_prefs(context)
+    if p is None:
+        return Settings()
+    return Settings(device=p.device, weights=bpy.path.abspath(p.weights) if p.weights else "",
+                    torch_variant=p.torch_variant)
+
+
+CLASSES = (MMDPreferences,)
+
+
+def register() -> None:
+    for c in CLASSES:
+        bpy.utils.register_class(c)
+
+
+def unregister() -> None:
+    for c in reversed(CLASSES):
+        bpy.utils.unregister_class(c)

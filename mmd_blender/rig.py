@@ -1,0 +1,160 @@
+"""The SMPL armature and its keyframes: thin bpy layer over model.convert's rig math."""
+from __future__ import annotations
+
+import bmesh
+import bpy
+import numpy as np
+from mathutils import Matrix, Vector
+
+from . import anim, deps, takes
+from .pipeline import Result, resample_result
+
+# Radii (metres) of the proxy body's limb capsules, by SMPL joint index; the rest use _RADIUS_DEFAULT.
+_RADIUS = {0: 0.11, 3: 0.11, 6: 0.12, 9: 0.12, 12: 0.05, 15: 0.09, 1: 0.075, 2: 0.075, 4: 0.055, 5: 0.055,
+           7: 0.04, 8: 0.04, 10: 0.03, 11: 0.03, 13: 0.05, 14: 0.05, 16: 0.045, 17: 0.045, 18: 0.04, 19: 0.04,
+           20: 0.035, 21: 0.035}
+_RADIUS_DEFAULT = 0.04
+
+
+def create_armature(scene: bpy.types.Scene, name: str, gender: str = "male",
+                    collection: bpy.types.Collection | None = None) -> bpy.types.Object:
+    """A new armature object with the 22 SMPL bones in rest pose (Z-up), identity object transform."""
+    convert = deps.model_module("convert")
+    skeleton = deps.model_module("skeleton")
+    torch = deps.require_torch()
+    layout = convert.rig_layout(skeleton.rest_joints(gender, dtype=torch.float64))
+    arm = bpy.data.armatures.new(name)
+    obj = bpy.data.objects.new(name, arm)
+    (collection or scene.collection).objects.link(obj)
+    obj["mmd_gender"] = gender
+    _build_bones(obj, layout)
+    for pb in obj.pose.bones:
+        pb.rotation_mode = "QUATERNION"
+    arm.display_type = "OCTAHEDRAL"
+    obj.show_in_front = True
+    return obj
+
+
+def _build_bones(obj: bpy.types.Object, layout: "RigLayout") -> None:  # noqa: F821 (model.convert.RigLayout)
+    """Edit bones from the layout. Needs edit mode, entered through a temporary view-layer selection."""
+    view_layer = bpy.context.view_layer
+    prev_active = view_layer.objects.active
+    prev_mode = bpy.context.mode
+    if prev_mode != "OBJECT" and prev_active is not None:
+        bpy.ops.object.mode_set(mode="OBJECT")
+    view_layer.objects.active = obj
+    bpy.ops.object.mode_set(mode="EDIT")
+    try:
+        ebs = obj.data.edit_bones
+        bones = []
+        for j, name in enumerate(layout.names):
+            eb = ebs.new(name)
+            eb.head = Vector(layout.heads[j])
+            eb.tail = Vector(layout.tails[j])
+            eb.align_roll(Vector(layout.roll_hints[j]))
+            bones.append(eb)
+        for j, p in enumerate(layout.parents):
+            if p >= 0:
+                bones[j].parent = bones[p]
+                bones[j].use_connect = bool(layout.connected[j])
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+        if prev_active is not None and prev_active.name in view_layer.objects:
+            view_layer.objects.active = prev_active
+
+
+def bone_rest_rotations(obj: bpy.types.Object) -> np.ndarray:
+    """(22, 3, 3) rest orientation of each SMPL bone in armature space, as Blender has it (matrix_local)."""
+    skeleton = deps.model_module("skeleton")
+    out = np.empty((skeleton.NUM_JOINTS, 3, 3))
+    for j, name in enumerate(skeleton.JOINT_NAMES):
+        out[j] = np.array(obj.data.bones[name].matrix_local.to_3x3())
+    return out
+
+
+def write_motion(obj: bpy.types.Object, result: Result, action_name: str, frame_start: float) -> bpy.types.Action:
+    """Key the result (already at the scene rate) onto the armature as one new Action; one key per frame."""
+    convert = deps.model_module("convert")
+    skeleton = deps.model_module("skeleton")
+    torch = deps.require_torch()
+    gender = obj.get("mmd_gender", "male")
+    rest = skeleton.rest_joints(gender, dtype=torch.float64)
+    quat, loc = convert.rig_channels(result.local_rot, result.trans, bone_rest_rotations(obj), rest)
+    frames = frame_start + np.arange(quat.shape[0], dtype=np.float64)
+    action, owner = anim.new_action(obj, action_name)
+    try:
+        for j, name in enumerate(skeleton.JOINT_NAMES):
+            base = f'pose.bones["{name}"]'
+            if j == 0:
+                anim.write_channels(owner, f"{base}.location", frames, loc, group=name)
+            anim.write_channels(owner, f"{base}.rotation_quaternion", frames, quat[:, j], group=name)
+    except BaseException:
+        obj.animation_data.action = None
+        bpy.data.actions.remove(action)
+        raise
+    action["mmd_fps"] = float(result.fps)
+    action.use_fake_user = False
+    return action
+
+
+def add_proxy_mesh(obj: bpy.types.Object, collection: bpy.types.Collection) -> bpy.types.Object:
+    """A renderable stand-in body: one capsule per bone plus a sphere per joint, rigidly skinned."""
+    skeleton = deps.model_module("skeleton")
+    bm = bmesh.new()
+    deform = bm.verts.layers.deform.verify()
+    for j, name in enumerate(skeleton.JOINT_NAMES):
+        bone = obj.data.bones[name]
+        radius = _RADIUS.get(j, _RADIUS_DEFAULT)
+        length = bone.length
+        head = bone.head_local.copy()
+        mid = bone.matrix_local @ Matrix.Translation((0, length / 2, 0))
+        if j == skeleton.HEAD:  # a skull rather than a limb
+            made = bmesh.ops.create_uvsphere(bm, u_segments=16, v_segments=10, radius=length * 0.55, matrix=mid)
+        else:
+            tip = radius * 0.8 if j in (0, 3, 6, 9) else radius * 0.6
+            made = bmesh.ops.create_cone(bm, cap_ends=True, segments=12, radius1=radius, radius2=tip, depth=length,
+                                         matrix=mid @ Matrix.Rotation(-np.pi / 2, 4, "X"))
+        sphere = bmesh.ops.create_uvsphere(bm, u_segments=12, v_segments=8, radius=radius * 1.05,
+                                           matrix=Matrix.Translation(head))
+        for v in made["verts"] + sphere["verts"]:
+            v[deform][j] = 1.0
+    mesh = bpy.data.meshes.new(f"{obj.name} body")
+    bm.to_mesh(mesh)
+    bm.free()
+    for poly in mesh.polygons:
+        poly.use_smooth = True
+    body = bpy.data.objects.new(f"{obj.name} body", mesh)
+    collection.objects.link(body)
+    for name in skeleton.JOINT_NAMES:
+        body.vertex_groups.new(name=name)
+    body.parent = obj
+    mod = body.modifiers.new("Armature", "ARMATURE")
+    mod.object = obj
+    body.color = (0.8, 0.55, 0.4, 1.0)
+    return body
+
+
+def add_result(scene: bpy.types.Scene, result: Result, *, name: str, frame_start: float | None = None,
+               gender: str = "male", proxy_mesh: bool = True) -> tuple[bpy.types.Object, bpy.types.Action]:
+    """A new collection with a new armature keyed by the result; nothing is left behind if it fails.
+
+    The result is resampled by time to the scene's frame rate and starts at frame_start (default: the
+    current frame); the scene's end frame grows to show all of it.
+    """
+    if frame_start is None:
+        frame_start = scene.frame_current
+    fps = takes.scene_fps(scene)
+    result = resample_result(result, fps)
+    coll = takes.new_collection(scene, f"MMD {name}")
+    try:
+        obj = create_armature(scene, f"MMD {name}", gender, coll)
+        action = write_motion(obj, result, name, frame_start)
+        if proxy_mesh:
+            add_proxy_mesh(obj, coll)
+    except BaseException:
+        takes.remove_collection(coll)
+        raise
+    last = int(np.ceil(frame_start + result.local_rot.shape[0] - 1))
+    if scene.frame_end < last:
+        scene.frame_end = last
+    return obj, action
