@@ -120,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default="mmd", help="a name from model.network.CONFIGS")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides, JSON values")
-    ap.add_argument("--data", required=True, help="dataset cache folder (python -m model.dataset)")
+    ap.add_argument("--data", default=None, help="dataset cache folder (python -m model.dataset)")
     ap.add_argument("--out", required=True, help="run folder")
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--lr", type=float, default=3e-4)
@@ -133,8 +133,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="auto")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--export", metavar="WEIGHTS", help="only export the EMA weights of --out's checkpoint to WEIGHTS")
     args = ap.parse_args(argv)
+    if args.export:
+        print(f"exported {export_checkpoint(args.out, args.export)}")
+        return 0
 
+    if not args.data:
+        ap.error("--data is required for training")
     from .dataset import WindowSampler
     from .inference import resolve_device
 
@@ -218,6 +224,28 @@ def main(argv: list[str] | None = None) -> int:
     path = save_weights(out / "final.safetensors", final, cfg, mean, std, meta)
     print(f"exported {path}")
     return 0
+
+
+def export_checkpoint(run_dir: str | Path, target: str | Path, data_note: str | None = None) -> Path:
+    """Export the EMA weights of a run's latest checkpoint (e.g. while it is still training)."""
+    run_dir = Path(run_dir)
+    info = json.loads((run_dir / "config.json").read_text())
+    cfg = ModelConfig.from_dict(info["config"])
+    model = build_denoiser(cfg)
+    ema = EMA(model, 0.0)
+    opt = torch.optim.AdamW(model.parameters())
+    step, mean, std, history = load_checkpoint(run_dir / "checkpoint.safetensors", model, ema, opt)
+    model.load_state_dict(ema.shadow)
+    args = info.get("args", {})
+    meta = {
+        "data": data_note or "Bandai Namco Research Motion Dataset 2 (train split, splits/bandai_train.txt), "
+                             "retargeted to SMPL, 60 fps",
+        "licence": "CC BY-NC 4.0 (non-commercial)", "licence_note": LICENCE_NOTE, "steps": step,
+        "batch": args.get("batch"), "lr": args.get("lr"), "weight_decay": args.get("weight_decay"),
+        "ema": args.get("ema"), "config_name": args.get("config"),
+        "train_minutes": round(history[-1].get("time", 0) / 60, 1) if history else None,
+    }
+    return save_weights(target, model, cfg, mean, std, meta)
 
 
 if __name__ == "__main__":
