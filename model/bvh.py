@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .motion_io import MotionFormatError
+from .rotations_np import euler_to_matrix, matrix_to_euler  # re-exported: model.bvh.euler_to_matrix etc.
 
 _AXES = "XYZ"
 _CHANNEL_NAMES = {
@@ -83,54 +84,6 @@ class BVH:
     def children(self, j: int) -> list[int]:
         """Indices of the joints whose parent is j."""
         return [i for i, p in enumerate(self.parents) if p == j]
-
-
-# ----------------------------------------------------------------------------------------------
-# Euler angles (numpy, degrees, intrinsic, BVH order)
-
-def _axis_rot(a: np.ndarray, axis: str) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    o, z = np.ones_like(a), np.zeros_like(a)
-    if axis == "X":
-        m = [o, z, z, z, c, -s, z, s, c]
-    elif axis == "Y":
-        m = [c, z, s, z, o, z, -s, z, c]
-    else:
-        m = [c, -s, z, s, c, z, z, z, o]
-    return np.stack(m, -1).reshape(a.shape + (3, 3))
-
-
-def euler_to_matrix(angles_deg: np.ndarray, order: str) -> np.ndarray:
-    """(..., k) degrees for the k axes in ``order`` -> (..., 3, 3); R = R_order[0] @ R_order[1] @ ..."""
-    angles = np.deg2rad(np.asarray(angles_deg, dtype=np.float64))
-    out = np.broadcast_to(np.eye(3), angles.shape[:-1] + (3, 3)).copy()
-    for i, axis in enumerate(order.upper()):
-        out = out @ _axis_rot(angles[..., i], axis)
-    return out
-
-
-def matrix_to_euler(m: np.ndarray, order: str) -> np.ndarray:
-    """(..., 3, 3) -> (..., 3) degrees with m = R_a(x0) @ R_b(x1) @ R_c(x2) for a three-axis ``order``.
-
-    Angles: x0, x2 in (-180, 180], x1 in [-90, 90]; at gimbal lock (|x1| = 90) x2 is set to 0.
-    """
-    order = order.upper()
-    if sorted(order) != ["X", "Y", "Z"]:
-        raise ValueError(f"Euler order must be a permutation of XYZ, got {order!r}")
-    i, j, k = (_AXES.index(a) for a in order)
-    e = 1.0 if (j - i) % 3 == 1 else -1.0  # even (cyclic) permutation or odd
-    m = np.asarray(m, dtype=np.float64)
-    sb = np.clip(e * m[..., i, k], -1.0, 1.0)
-    b = np.arcsin(sb)
-    a = np.arctan2(-e * m[..., j, k], m[..., k, k])
-    c = np.arctan2(-e * m[..., i, j], m[..., i, i])
-    lock = np.abs(sb) > 1.0 - 1e-10
-    if np.any(lock):
-        # m = R_i(a) @ R_j(+-90): column j is R_i(a) @ e_j, whose j- and k-components are cos a, e sin a
-        a_lock = np.arctan2(e * m[..., k, j], m[..., j, j])
-        a = np.where(lock, a_lock, a)
-        c = np.where(lock, 0.0, c)
-    return np.rad2deg(np.stack([a, b, c], -1))
 
 
 # ----------------------------------------------------------------------------------------------

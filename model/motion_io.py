@@ -4,15 +4,17 @@
     iter_motion_files(paths) -> list[Path]                     files and folders (recursive)
 
 `MotionFormatError` (a ValueError) is what every reader raises for bad input; the message is one
-line naming the file and the line or field at fault. The readers are imported lazily so that
-`model.bvh` / `model.amass` can import this module for the exception without a cycle.
+line naming the file and the line or field at fault. The readers (and `Motion`, which needs
+torch) are imported lazily so that `model.bvh` / `model.amass` can import this module for the
+exception without a cycle, and `model.bvh` imports without torch.
 """
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Iterable
+from typing import TYPE_CHECKING, Iterable
 
-from .motion import Motion
+if TYPE_CHECKING:  # pragma: no cover - model.motion imports torch; the readers import it when they run
+    from .motion import Motion
 
 SUPPORTED_SUFFIXES = (".npz", ".bvh")
 # AMASS folders hold per-subject body-shape files beside the takes; they are not motions.

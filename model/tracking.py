@@ -56,8 +56,8 @@ from typing import TYPE_CHECKING, Any, Mapping, Sequence
 import numpy as np
 
 from . import tracking_formats as tf
-from .tracking_formats import (DEVICES, RawDevice, RawRecording, TrackingFormatError, axis_rotation,
-                               matrix_to_quat, quat_slerp, quat_to_matrix)
+from .rotations_np import axis_rotation, matrix_to_quat, quat_slerp, quat_to_matrix
+from .tracking_formats import DEVICES, RawDevice, RawRecording, TrackingFormatError
 
 if TYPE_CHECKING:  # pragma: no cover
     import torch

@@ -30,6 +30,11 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
+# numpy rotation helpers (matrices act on column vectors; quaternions scalar-first w, x, y, z); also
+# public names of this module (tests and tools import them from here)
+from .rotations_np import (axis_rotation, euler_to_matrix, matrix_to_euler, matrix_to_quat, quat_slerp,
+                           quat_to_matrix)
+
 DEVICES: tuple[str, ...] = ("head", "left", "right")
 
 
@@ -52,96 +57,9 @@ def _list_names(names: Sequence[str], n: int = 24) -> str:
     return shown + (f", ... (+{len(names) - n} more)" if len(names) > n else "")
 
 
-# --------------------------------------------------------------------------------------------------
-# numpy rotation helpers (matrices act on column vectors; quaternions scalar-first w, x, y, z)
-# --------------------------------------------------------------------------------------------------
-
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """(..., 4) wxyz (normalised here) -> (..., 3, 3)."""
-    q = np.asarray(q, dtype=np.float64)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    m = np.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        axis=-1,
-    )
-    return m.reshape(q.shape[:-1] + (3, 3))
-
-
-def matrix_to_quat(m: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) -> (..., 4) wxyz with w >= 0, using the best-conditioned of the four formulas."""
-    m = np.asarray(m, dtype=np.float64)
-    m00, m01, m02 = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
-    m10, m11, m12 = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
-    m20, m21, m22 = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
-    cands = np.stack(
-        [
-            np.stack([1 + m00 + m11 + m22, m21 - m12, m02 - m20, m10 - m01], -1),
-            np.stack([m21 - m12, 1 + m00 - m11 - m22, m01 + m10, m02 + m20], -1),
-            np.stack([m02 - m20, m01 + m10, 1 - m00 + m11 - m22, m12 + m21], -1),
-            np.stack([m10 - m01, m02 + m20, m12 + m21, 1 - m00 - m11 + m22], -1),
-        ],
-        axis=-2,
-    )
-    diag = np.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], -1)
-    best = np.argmax(np.nan_to_num(diag, nan=-1.0), axis=-1)
-    q = np.take_along_axis(cands, best[..., None, None].repeat(4, -1), axis=-2)[..., 0, :]
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    return np.where(q[..., :1] < 0, -q, q)
-
-
-def quat_slerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Shortest-path slerp between unit wxyz quaternions a, b (..., 4) at fractions t (...)."""
-    t = np.asarray(t, dtype=np.float64)[..., None]
-    dot = np.sum(a * b, axis=-1, keepdims=True)
-    b = np.where(dot < 0, -b, b)
-    dot = np.clip(np.abs(dot), 0.0, 1.0)
-    theta = np.arccos(dot)
-    s = np.sin(theta)
-    near = s < 1e-9
-    safe = np.where(near, 1.0, s)
-    wa = np.where(near, 1 - t, np.sin((1 - t) * theta) / safe)
-    wb = np.where(near, t, np.sin(t * theta) / safe)
-    q = wa * a + wb * b
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
-
-
-def axis_rotation(axis: str, deg: float | np.ndarray) -> np.ndarray:
-    """Right-handed rotation by ``deg`` degrees about x, y or z; (..., 3, 3)."""
-    a = np.deg2rad(np.asarray(deg, dtype=np.float64))
-    c, s = np.cos(a), np.sin(a)
-    o, z = np.ones_like(a), np.zeros_like(a)
-    rows = {
-        "x": [o, z, z, z, c, -s, z, s, c],
-        "y": [c, z, s, z, o, z, -s, z, c],
-        "z": [c, -s, z, s, c, z, z, z, o],
-    }[axis.lower()]
-    return np.stack(rows, axis=-1).reshape(a.shape + (3, 3))
-
-
-def euler_to_matrix(angles_deg: np.ndarray, order: str) -> np.ndarray:
-    """Intrinsic Euler angles in degrees, BVH style: order "ZXY" -> Rz(a0) @ Rx(a1) @ Ry(a2)."""
-    out = None
-    for i, ax in enumerate(order):
-        r = axis_rotation(ax, angles_deg[..., i])
-        out = r if out is None else out @ r
-    return out
-
-
 def matrix_to_euler_zxy(m: np.ndarray) -> np.ndarray:
     """(..., 3, 3) -> (..., 3) degrees (z, x, y) with R = Rz(z) @ Rx(x) @ Ry(y); x in [-90, 90]."""
-    sx = np.clip(m[..., 2, 1], -1.0, 1.0)
-    x = np.arcsin(sx)
-    z = np.arctan2(-m[..., 0, 1], m[..., 1, 1])
-    y = np.arctan2(-m[..., 2, 0], m[..., 2, 2])
-    lock = np.abs(sx) > 1 - 1e-9  # gimbal lock: put everything into z
-    z = np.where(lock, np.arctan2(m[..., 1, 0], m[..., 0, 0]), z)
-    y = np.where(lock, 0.0, y)
-    return np.rad2deg(np.stack([z, x, y], axis=-1))
+    return matrix_to_euler(m, "ZXY")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -919,7 +837,7 @@ def read_bvh(path: str) -> RawRecording:
     """Read a tracking BVH: global pose of the head and hand joints per frame (file axes/units)."""
     path = str(path)
     try:
-        from . import bvh as bvh_mod  # lazy: model.bvh currently pulls in torch through model.motion_io
+        from . import bvh as bvh_mod  # lazy: only BVH reading needs model.bvh (and model.motion_io)
     except ImportError as e:
         raise ImportError(f"{path}: reading BVH needs model.bvh, which could not be imported ({e})") from e
     try:
