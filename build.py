@@ -25,6 +25,8 @@ SHARED = ROOT.parent / "shared"
 # torch first and pinned: on our machines this takes a CPU build from local disk instead of a CUDA download.
 TORCH = "torch==2.13.0"
 REQUIREMENTS = ["numpy>=1.24,<2", "tqdm>=4.60", "safetensors>=0.4", "pytest>=7", "matplotlib>=3.7", "bpy==5.0.1"]
+# optional: the real SMPL body when a user has licensed SMPL model files (pure Python; torch/numpy already here)
+NO_DEPS = ["smplx==0.1.28"]
 REST_JOINTS = "smpl_rest_joints.json"
 
 
@@ -44,10 +46,10 @@ def setup() -> Path:
         if run([sys.executable, "-m", "venv", VENV]) != 0:
             sys.exit("could not create .venv")
     stamp = VENV / ".mmd-setup"
-    want = hashlib.sha256("\n".join([TORCH, *REQUIREMENTS]).encode()).hexdigest()
+    want = hashlib.sha256("\n".join([TORCH, *REQUIREMENTS, *NO_DEPS]).encode()).hexdigest()
     if not stamp.exists() or stamp.read_text() != want:
         pip = [py, "-m", "pip", "install", "--disable-pip-version-check", "-q"]
-        if run([*pip, TORCH]) != 0 or run([*pip, *REQUIREMENTS]) != 0:
+        if run([*pip, TORCH]) != 0 or run([*pip, *REQUIREMENTS]) != 0 or run([*pip, "--no-deps", *NO_DEPS]) != 0:
             sys.exit("dependency installation failed")
         stamp.write_text(want)
     copy_shared_data()

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import importlib
 
-_MODULES = ("preferences", "properties", "ops_prefs", "ops_import", "ops_run", "panels")
+_MODULES = ("preferences", "properties", "ops_prefs", "ops_import", "ops_run", "ops_heatmap", "panels")
 _cli_handle = None
 
 

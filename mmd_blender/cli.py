@@ -1,8 +1,16 @@
-"""Headless batch conversion: ``blender -b -c mmd_convert INPUTS... -o OUTDIR [options]``.
+"""Headless batch conversion: ``blender -b -c mmd_convert INPUTS... -o OUTDIR [options]`` (with bpy as a
+Python module: ``python -m mmd_blender.cli INPUTS... -o OUTDIR [options]``).
 
 Each input (tracking file, AMASS .npz, or a folder of them) becomes a fresh scene with the input empties
 and a keyed SMPL armature, exported to the chosen formats. A failing file is reported in one line and
 skipped; a summary table closes the run; the exit status is non-zero if any file failed.
+
+With ``--gt GT`` (an AMASS .npz or full-body BVH) the ground truth joins the scene as a ghost armature
+and the reconstruction is scored against it: the .blend carries both armatures and the error heatmap,
+and STEM_metrics.json (the keys of ``python -m model.evaluate --json``), STEM_errors.csv (per frame,
+per joint) and STEM_heatmap.png (the worst frame, Workbench) are written. When the input is the
+ground-truth file itself, the tracking is synthesised from it (benchmark mode), exactly as
+``python -m model.evaluate`` does, so both report the same metrics for the same seed and device.
 """
 from __future__ import annotations
 
@@ -48,6 +56,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--offsets", default="none", help="device -> joint offsets: none, quest, index")
     p.add_argument("--no-mesh", action="store_true", help="armature only, no proxy body mesh")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    g = p.add_argument_group("ground truth (benchmark)")
+    g.add_argument("--gt", default=None, metavar="GT_FILE",
+                   help="ground truth (AMASS .npz or full-body .bvh): add it as a ghost, score and render the heatmap; "
+                        "give the input itself for benchmark mode")
+    g.add_argument("--heatmap-min", type=float, default=0.0, help="error (cm) at the bottom of the colour map")
+    g.add_argument("--heatmap-max", type=float, default=15.0, help="error (cm) at the top of the colour map")
+    g.add_argument("--colormap", default="viridis", choices=["viridis", "inferno"])
+    g.add_argument("--smpl-models", default="", metavar="DIR",
+                   help="folder with your licensed SMPL / SMPL-H / SMPL-X .npz model files (needs smplx)")
+    g.add_argument("--ghost-wire", action="store_true", help="show the ground truth as wireframe")
+    g.add_argument("--ghost-offset", type=float, default=0.0, metavar="M",
+                   help="move the ground truth this far along +X (metres) so both bodies are seen apart")
+    g.add_argument("--render-size", default="1280x720", help="heatmap PNG size WxH")
+    g.add_argument("--no-render", action="store_true", help="no heatmap PNG")
     return p
 
 
@@ -65,6 +87,7 @@ def main(argv: list[str]) -> int:
     try:
         args = parser.parse_args(argv)
         exports = parse_exports(args.export)
+        gt_options = _gt_options(args)
     except SystemExit as ex:  # argparse already printed the message / help
         return int(ex.code or 0)
     except ValueError as ex:
@@ -103,7 +126,7 @@ def main(argv: list[str]) -> int:
             row.frames, row.outputs = convert_one(path, out_dir, stem, rec, exports=exports, fps=fps,
                                                   steps=args.steps, seed=args.seed, overlap=args.overlap,
                                                   mesh=not args.no_mesh, progress=bars.step,
-                                                  tracking_options=tracking_options)
+                                                  tracking_options=tracking_options, gt_options=gt_options)
             row.ok = True
         except Exception as ex:
             row.error = pipeline.error_line(ex, path)
@@ -117,22 +140,59 @@ def main(argv: list[str]) -> int:
     return 0 if all(r.ok for r in rows) else 1
 
 
+def _gt_options(args: argparse.Namespace) -> dict | None:
+    """The --gt group as a dict (None without --gt); ValueError for bad values."""
+    if args.gt is None:
+        return None
+    if len(args.inputs) != 1 or Path(args.inputs[0]).is_dir():
+        raise ValueError("--gt compares one input with its ground truth; give exactly one input file")
+    if not args.heatmap_max > args.heatmap_min:
+        raise ValueError(f"--heatmap-max ({args.heatmap_max}) must be above --heatmap-min ({args.heatmap_min})")
+    try:
+        w, h = (int(v) for v in args.render_size.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--render-size must be WxH, got {args.render_size!r}") from None
+    return {"path": Path(args.gt), "min": args.heatmap_min, "max": args.heatmap_max, "colormap": args.colormap,
+            "smpl_models": args.smpl_models, "wire": args.ghost_wire, "offset": args.ghost_offset,
+            "size": (w, h), "render": not args.no_render}
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return a.resolve() == b.resolve() or (a.exists() and b.exists() and a.samefile(b))
+    except OSError:
+        return False
+
+
 def convert_one(path: Path, out_dir: Path, stem: str, rec, *, exports: list[str], fps: float,
                 steps: int | None, seed: int, overlap: int | None, mesh: bool = True,
                 progress: Callable[[int, int], None] | None = None,
-                tracking_options: dict[str, str] | None = None) -> tuple[int, list[str]]:
+                tracking_options: dict[str, str] | None = None,
+                gt_options: dict | None = None) -> tuple[int, list[str]]:
     """One input -> a fresh scene -> exported files; returns (output frames, written paths)."""
     import bpy
 
     from . import deps, pipeline, rig, takes
 
-    take = pipeline.load_any_take(path, **(tracking_options or {}))
+    gt_motion = None
+    if gt_options is not None and (_same_file(path, gt_options["path"]) or path.suffix.lower() == ".npz"):
+        take = pipeline.load_motion_take(path)  # benchmark mode: the protocol input from the ground truth
+        if _same_file(path, gt_options["path"]):
+            gt_motion = take.ground_truth
+    else:
+        take = pipeline.load_any_take(path, **(tracking_options or {}))
+    if gt_options is not None and gt_motion is None:
+        gt_motion = pipeline.load_ground_truth(gt_options["path"])
     result = pipeline.reconstruct(take, rec, steps=steps, seed=seed, overlap=overlap, progress=progress)
     scene = _fresh_scene(fps)
-    takes.add_take(scene, take, frame_start=scene.frame_start)
-    obj, _action = rig.add_result(scene, result, name=stem, frame_start=scene.frame_start, proxy_mesh=mesh)
-    out_frames = int(scene.frame_end - scene.frame_start + 1)
+    coll = takes.add_take(scene, take, frame_start=scene.frame_start)
     written = []
+    if gt_options is None:
+        obj, _action = rig.add_result(scene, result, name=stem, frame_start=scene.frame_start, proxy_mesh=mesh)
+    else:
+        obj, png_frame, extra = _compare(scene, coll, result, gt_motion, stem, out_dir, gt_options, mesh)
+        written += extra
+    out_frames = int(scene.frame_end - scene.frame_start + 1)
     for fmt in exports:
         target = out_dir / f"{stem}.{fmt}"
         if target.resolve() == path.resolve():
@@ -147,7 +207,44 @@ def convert_one(path: Path, out_dir: Path, stem: str, rec, *, exports: list[str]
             motion = pipeline.result_motion(pipeline.resample_result(result, fps))
             deps.model_module("amass").write_amass(target, motion)
         written.append(str(target))
+    if gt_options is not None and gt_options["render"]:
+        from . import heatmap
+
+        w, h = gt_options["size"]
+        written.append(str(heatmap.render_png(scene, out_dir / f"{stem}_heatmap.png", png_frame, w, h)))
     return out_frames, written
+
+
+def _compare(scene, take_coll, result, gt_motion, stem: str, out_dir: Path, opts: dict, mesh: bool):
+    """Ghost + heatmap + metrics JSON + errors CSV (+ the render set-up); returns (armature, worst frame, files)."""
+    import json
+
+    import numpy as np
+
+    from . import heatmap
+
+    s = scene.mmd
+    s.heatmap_min, s.heatmap_max, s.heatmap_colormap = opts["min"], opts["max"], opts["colormap"].upper()
+    s.ghost_wire = opts["wire"]
+    recon, gt, evaluation = heatmap.setup_comparison(
+        scene, result, gt_motion, name=stem, frame_start=scene.frame_start, smpl_folder=opts["smpl_models"],
+        proxy_mesh=mesh, wire=opts["wire"], take_collection=take_coll)
+    for w in evaluation.warnings:
+        print(f"warning: {stem}: {w}", file=sys.stderr)
+    if opts["offset"]:
+        gt.location.x += opts["offset"]
+    files = []
+    metrics_path = out_dir / f"{stem}_metrics.json"
+    metrics_path.write_text(json.dumps(heatmap.metrics_of(recon), indent=2) + "\n")
+    files.append(str(metrics_path))
+    files.append(str(heatmap.export_csv(recon, scene, out_dir / f"{stem}_errors.csv")))
+    summary = heatmap.summary_of(recon)
+    frame = heatmap.scene_frame(recon, scene, int(summary["worst_frame"]))
+    scene.frame_set(frame)
+    if opts["render"]:
+        points = [np.array(o.matrix_world @ pb.head) for o in (gt, recon) for pb in heatmap.ordered_bones(o)]
+        heatmap.stage_render(scene, np.array(points))
+    return recon, frame, files
 
 
 def _fresh_scene(fps: float):
@@ -254,3 +351,18 @@ class _Bars:
     def close(self) -> None:
         if self._files is not None:
             self._files.close()
+
+
+def _run_as_module() -> int:
+    """``python -m mmd_blender.cli ARGS`` with Blender as a Python module (no ``blender -c`` there)."""
+    import bpy
+
+    import mmd_blender
+
+    if not hasattr(bpy.types.Scene, "mmd"):
+        mmd_blender.register()
+    return main(sys.argv[1:])
+
+
+if __name__ == "__main__":
+    sys.exit(_run_as_module())

@@ -22,7 +22,8 @@ ADDON_DIR = Path(__file__).resolve().parent
 ROOT = ADDON_DIR.parent
 MANIFEST = ROOT / "blender_manifest.toml"
 # What goes from assets/ into the zip: the weights with their metadata and licence, the sample recording.
-ASSETS = ("mmd_weights.safetensors", "mmd_weights.json", "sample_vr_recording.csv", "LICENSE*")
+ASSETS = ("mmd_weights.safetensors", "mmd_weights.json", "sample_vr_recording.csv", "body_mesh.npz",
+          "body_mesh.LICENSE.txt", "LICENSE*")
 _SKIP_DIRS = {"__pycache__", ".pytest_cache"}
 _SKIP_SUFFIXES = {".pyc", ".pyo", ".so", ".dll", ".dylib", ".blend1"}
 _DEV_ONLY = {"package.py", "demo.py"}  # build and demo tools stay in the repository

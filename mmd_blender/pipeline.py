@@ -48,8 +48,14 @@ class Take:
         return (self.num_frames - 1) / self.fps
 
     def sparse(self) -> Any:
-        """(N, 54) float32 torch tensor: the model input (model.features.sparse_from_globals)."""
+        """(N, 54) float32 torch tensor: the model input (model.features.sparse_from_globals).
+
+        A ground-truth take that still holds its motion gets exactly the protocol input of
+        ``python -m model.evaluate`` (model.evaluate.sparse_input), so both report the same metrics.
+        """
         torch = deps.require_torch()
+        if self.ground_truth is not None and self.ground_truth.num_frames == self.num_frames:
+            return deps.model_module("evaluate").sparse_input(self.ground_truth)
         features = deps.model_module("features")
         m = torch.from_numpy(np.ascontiguousarray(self.joints, dtype=np.float64))
         return features.sparse_from_globals(m[..., :3, :3], m[..., :3, 3]).float()
@@ -103,11 +109,14 @@ def take_from_matrices(times: np.ndarray, head: np.ndarray, left: np.ndarray, ri
 
 
 def take_from_motion(motion: Any, name: str, source: str) -> Take:
-    """Benchmark mode: a full-body SMPL motion -> Take whose input is the FK of head and wrists."""
+    """Benchmark mode: a full-body SMPL motion -> Take whose input is the FK of head and wrists.
+
+    The FK uses the protocol's skeleton (male zero shape, whatever the file's gender), as
+    model.evaluate does: the empties show exactly what the model is given.
+    """
     torch = deps.require_torch()
     skeleton = deps.model_module("skeleton")
-    gender = motion.gender if motion.gender in skeleton.GENDERS else "male"
-    rest = skeleton.rest_joints(gender, dtype=torch.float64)
+    rest = skeleton.rest_joints("male", dtype=torch.float64)
     local_rot, trans = motion.local_rot.double(), motion.trans.double()
     if abs(float(motion.fps) - MODEL_FPS) > 1e-6:
         local_rot, trans = deps.model_module("convert").resample(local_rot, trans, float(motion.fps), MODEL_FPS)
@@ -129,6 +138,17 @@ def load_motion_take(path: str | Path, fps: float = MODEL_FPS) -> Take:
     path = Path(path)
     motion = deps.model_module("motion_io").load_motion(path, fps=fps)
     return take_from_motion(motion, path.stem, str(path))
+
+
+def load_ground_truth(path: str | Path, fps: float = MODEL_FPS) -> Any:
+    """An AMASS .npz or full-body BVH (retargeted to SMPL) as a model.motion.Motion at ``fps``."""
+    deps.require_torch()
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(2, "No such file", str(path))
+    if path.suffix.lower() not in (".npz", ".bvh"):
+        raise ValueError(f"{path.name}: ground truth must be an AMASS .npz or a full-body .bvh")
+    return deps.model_module("motion_io").load_motion(path, fps=fps)
 
 
 def load_any_take(path: str | Path, **tracking_options: Any) -> Take:
@@ -250,6 +270,42 @@ def resample_result(result: Result, fps: float) -> Result:
 def result_motion(result: Result) -> Any:
     """Result -> model.motion.Motion (for the npz / BVH writers)."""
     return deps.model_module("motion").Motion(result.local_rot, result.trans, result.fps, source=result.name)
+
+
+@dataclass
+class Evaluation:
+    """A reconstruction scored against ground truth at the model rate (model.evaluate's numbers)."""
+
+    metrics: dict            # exactly model.metrics.RESULT_KEYS (model.evaluate.evaluate_motion)
+    errors: np.ndarray       # (N, 22) per-frame per-joint position error, cm
+    fps: float
+    warnings: list[str] = field(default_factory=list)
+
+
+def evaluate_result(result: Result, ground_truth: Any) -> Evaluation:
+    """Metrics and per-joint errors of a result against a ground-truth Motion, both from frame 0.
+
+    The two are time-aligned by their first frames; a length mismatch is trimmed to the shorter one
+    (with a warning), a rate mismatch resamples the result to the ground truth's rate.
+    """
+    torch = deps.require_torch()
+    evaluate = deps.model_module("evaluate")
+    motion_mod = deps.model_module("motion")
+    warnings = []
+    gt = ground_truth
+    if abs(float(result.fps) - float(gt.fps)) > 1e-6:
+        result = resample_result(result, float(gt.fps))
+    n = min(int(result.local_rot.shape[0]), gt.num_frames)
+    if n != gt.num_frames or n != int(result.local_rot.shape[0]):
+        warnings.append(f"reconstruction has {int(result.local_rot.shape[0])} frames and ground truth "
+                        f"{gt.num_frames}: compared over the first {n}")
+        gt = motion_mod.Motion(gt.local_rot[:n], gt.trans[:n], gt.fps, gender=gt.gender, betas=gt.betas,
+                               source=gt.source, meta=gt.meta)
+        result = Result(result.local_rot[:n], result.trans[:n], result.fps, result.name)
+    with torch.no_grad():
+        metrics = evaluate.evaluate_motion(result, gt)
+        errors = evaluate.joint_errors(result, gt)
+    return Evaluation(dict(metrics), np.asarray(errors, dtype=np.float64), float(gt.fps), warnings)
 
 
 # --------------------------------------------------------------------------------------------------

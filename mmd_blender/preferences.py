@@ -1,4 +1,4 @@
-"""Add-on preferences: PyTorch status and installation, device, custom weights."""
+"""Add-on preferences: PyTorch status and installation, device, custom weights, the user's SMPL models."""
 from __future__ import annotations
 
 import sys
@@ -59,6 +59,11 @@ class MMDPreferences(bpy.types.AddonPreferences):
                                           description="Which PyTorch build Install PyTorch downloads")
     weights: bpy.props.StringProperty(name="Weights", subtype="FILE_PATH",
                                       description="Custom .safetensors weights (empty: the bundled ones)")
+    smpl_models: bpy.props.StringProperty(
+        name="SMPL Models", subtype="DIR_PATH",
+        description="Folder with your own licensed SMPL / SMPL-H / SMPL-X model files in .npz format "
+                    "(e.g. SMPL_MALE.npz, smplh/female/model.npz); .pkl files are not read. Empty: the bundled "
+                    "CC0 body. Needs the smplx package")
 
     def draw(self, context: bpy.types.Context) -> None:
         layout = self.layout
@@ -80,7 +85,17 @@ class MMDPreferences(bpy.types.AddonPreferences):
         else:
             col.operator("mmd.check_torch", icon="VIEWZOOM")
         col.prop(self, "weights")
-        layout.label(text="Code: MIT. Bundled weights: CC BY-NC 4.0 (non-commercial use only)", icon="INFO")
+        box = layout.box()
+        box.prop(self, "smpl_models")
+        if self.smpl_models:
+            import importlib.util
+
+            if importlib.util.find_spec("smplx") is None:
+                box.label(text="smplx is not installed: the bundled body is used (pip install --no-deps smplx)",
+                          icon="ERROR")
+            box.label(text="SMPL-family models are licensed separately: use them under their own terms", icon="INFO")
+        layout.label(text="Code: MIT. Bundled weights: CC BY-NC 4.0 (non-commercial use only). "
+                          "Bundled body mesh: CC0 (MakeHuman)", icon="INFO")
 
 
 @dataclass(frozen=True)
@@ -90,6 +105,7 @@ class Settings:
     device: str = "AUTO"
     weights: str = ""
     torch_variant: str = "CPU"
+    smpl_models: str = ""
 
 
 def get_prefs(context: bpy.types.Context | None = None) -> MMDPreferences | None:
@@ -103,7 +119,8 @@ def settings(context: bpy.types.Context | None = None) -> Settings:
     if p is None:
         return Settings()
     return Settings(device=p.device, weights=bpy.path.abspath(p.weights) if p.weights else "",
-                    torch_variant=p.torch_variant)
+                    torch_variant=p.torch_variant,
+                    smpl_models=bpy.path.abspath(p.smpl_models) if p.smpl_models else "")
 
 
 CLASSES = (MMDPreferences,)

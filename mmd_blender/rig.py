@@ -14,19 +14,30 @@ _RADIUS = {0: 0.11, 3: 0.11, 6: 0.12, 9: 0.12, 12: 0.05, 15: 0.09, 1: 0.075, 2: 
            7: 0.04, 8: 0.04, 10: 0.03, 11: 0.03, 13: 0.05, 14: 0.05, 16: 0.045, 17: 0.045, 18: 0.04, 19: 0.04,
            20: 0.035, 21: 0.035}
 _RADIUS_DEFAULT = 0.04
+SKIN_COLOR = (0.8, 0.55, 0.4, 1.0)
 
 
 def create_armature(scene: bpy.types.Scene, name: str, gender: str = "male",
-                    collection: bpy.types.Collection | None = None) -> bpy.types.Object:
-    """A new armature object with the 22 SMPL bones in rest pose (Z-up), identity object transform."""
+                    collection: bpy.types.Collection | None = None, rest: np.ndarray | None = None) -> bpy.types.Object:
+    """A new armature object with the 22 SMPL bones in rest pose (Z-up), identity object transform.
+
+    ``rest`` (22, 3) SMPL-axes joints replace the gender's table (a shaped SMPL body); they are kept on
+    the object (``mmd_rest_joints``) so the keys are written for that skeleton.
+    """
     convert = deps.model_module("convert")
     skeleton = deps.model_module("skeleton")
     torch = deps.require_torch()
-    layout = convert.rig_layout(skeleton.rest_joints(gender, dtype=torch.float64))
+    if rest is None:
+        rest_t = skeleton.rest_joints(gender, dtype=torch.float64)
+    else:
+        rest_t = torch.as_tensor(np.asarray(rest, dtype=np.float64).reshape(skeleton.NUM_JOINTS, 3))
+    layout = convert.rig_layout(rest_t)
     arm = bpy.data.armatures.new(name)
     obj = bpy.data.objects.new(name, arm)
     (collection or scene.collection).objects.link(obj)
     obj["mmd_gender"] = gender
+    if rest is not None:
+        obj["mmd_rest_joints"] = rest_t.numpy().ravel()
     _build_bones(obj, layout)
     for pb in obj.pose.bones:
         pb.rotation_mode = "QUATERNION"
@@ -63,6 +74,16 @@ def _build_bones(obj: bpy.types.Object, layout: "RigLayout") -> None:  # noqa: F
             view_layer.objects.active = prev_active
 
 
+def rest_joints_of(obj: bpy.types.Object) -> np.ndarray:
+    """(22, 3) SMPL-axes rest joints the armature was built on (its own, else its gender's table)."""
+    skeleton = deps.model_module("skeleton")
+    torch = deps.require_torch()
+    if "mmd_rest_joints" in obj.keys():
+        return np.array(obj["mmd_rest_joints"], dtype=np.float64, copy=True).reshape(skeleton.NUM_JOINTS, 3)
+    gender = obj.get("mmd_gender", "male")
+    return skeleton.rest_joints(gender if gender in skeleton.GENDERS else "male", dtype=torch.float64).numpy()
+
+
 def bone_rest_rotations(obj: bpy.types.Object) -> np.ndarray:
     """(22, 3, 3) rest orientation of each SMPL bone in armature space, as Blender has it (matrix_local)."""
     skeleton = deps.model_module("skeleton")
@@ -76,10 +97,7 @@ def write_motion(obj: bpy.types.Object, result: Result, action_name: str, frame_
     """Key the result (already at the scene rate) onto the armature as one new Action; one key per frame."""
     convert = deps.model_module("convert")
     skeleton = deps.model_module("skeleton")
-    torch = deps.require_torch()
-    gender = obj.get("mmd_gender", "male")
-    rest = skeleton.rest_joints(gender, dtype=torch.float64)
-    quat, loc = convert.rig_channels(result.local_rot, result.trans, bone_rest_rotations(obj), rest)
+    quat, loc = convert.rig_channels(result.local_rot, result.trans, bone_rest_rotations(obj), rest_joints_of(obj))
     frames = frame_start + np.arange(quat.shape[0], dtype=np.float64)
     action, owner = anim.new_action(obj, action_name)
     try:
@@ -97,8 +115,80 @@ def write_motion(obj: bpy.types.Object, result: Result, action_name: str, frame_
     return action
 
 
-def add_proxy_mesh(obj: bpy.types.Object, collection: bpy.types.Collection) -> bpy.types.Object:
-    """A renderable stand-in body: one capsule per bone plus a sphere per joint, rigidly skinned."""
+def add_proxy_mesh(obj: bpy.types.Object, collection: bpy.types.Collection,
+                   body: "BodyMesh | None" = None) -> bpy.types.Object:  # noqa: F821 (model.body_mesh)
+    """The armature's skinned body mesh: ``body`` when given (e.g. the user's SMPL mesh), else the bundled
+    CC0 human re-posed onto the armature's rest skeleton, else (no asset) capsules."""
+    if body is None:
+        body = default_body(rest_joints_of(obj))
+        if body is None:
+            return add_capsule_mesh(obj, collection)
+    return add_body_mesh(obj, collection, body)
+
+
+_BODY_CACHE: dict[bytes, object] = {}
+
+
+def default_body(rest: np.ndarray) -> "BodyMesh | None":  # noqa: F821
+    """The bundled human fitted to rest joints (cached per skeleton); None when the asset is missing."""
+    key = np.round(np.asarray(rest, dtype=np.float64), 6).tobytes()
+    if key not in _BODY_CACHE:
+        path = deps.assets_dir() / "body_mesh.npz"
+        if not path.is_file():
+            return None
+        _BODY_CACHE.clear()  # one skeleton at a time is what a scene usually needs
+        _BODY_CACHE[key] = deps.model_module("body_mesh").load_body_mesh(rest, path)
+    return _BODY_CACHE[key]
+
+
+def add_body_mesh(obj: bpy.types.Object, collection: bpy.types.Collection,
+                  body: "BodyMesh") -> bpy.types.Object:  # noqa: F821 (model.body_mesh.BodyMesh)
+    """A mesh object from a model.body_mesh.BodyMesh (SMPL axes), one vertex group per SMPL bone, skinned."""
+    skeleton = deps.model_module("skeleton")
+    mesh = bpy.data.meshes.new(f"{obj.name} body")
+    mesh.from_pydata(body.to_z_up().tolist(), [], body.polygons())
+    mesh.polygons.foreach_set("use_smooth", np.ones(len(mesh.polygons), dtype=bool))
+    mesh.update()
+    ob = _bind(obj, collection, mesh)
+    w = np.asarray(body.weights, dtype=np.float64)
+    for j, name in enumerate(skeleton.JOINT_NAMES):
+        vg = ob.vertex_groups[name]
+        col = w[:, j]
+        full = np.flatnonzero(col >= 1.0 - 1e-6)
+        if len(full):
+            vg.add(full.tolist(), 1.0, "REPLACE")
+        for v in np.flatnonzero((col > 0.0) & (col < 1.0 - 1e-6)).tolist():
+            vg.add([v], float(col[v]), "REPLACE")
+    ob["mmd_body"] = body.source
+    if body.notice:
+        ob["mmd_body_notice"] = body.notice
+    return ob
+
+
+def _bind(obj: bpy.types.Object, collection: bpy.types.Collection, mesh: bpy.types.Mesh) -> bpy.types.Object:
+    """Mesh object parented to the armature with its 22 vertex groups and an Armature modifier."""
+    skeleton = deps.model_module("skeleton")
+    body = bpy.data.objects.new(f"{obj.name} body", mesh)
+    collection.objects.link(body)
+    for name in skeleton.JOINT_NAMES:
+        body.vertex_groups.new(name=name)
+    body.parent = obj
+    mod = body.modifiers.new("Armature", "ARMATURE")
+    mod.object = obj
+    body.color = SKIN_COLOR
+    return body
+
+
+def body_of(obj: bpy.types.Object) -> bpy.types.Object | None:
+    """The skinned body mesh of an armature (None if it has none)."""
+    for child in obj.children:
+        if child.type == "MESH" and "mmd_body" in child.keys():
+            return child
+    return None
+
+
+def add_capsule_mesh(obj: bpy.types.Object, collection: bpy.types.Collection) -> bpy.types.Object:
+    """The fallback body (no mesh asset): one capsule per bone plus a sphere per joint, rigidly skinned."""
     skeleton = deps.model_module("skeleton")
     bm = bmesh.new()
     deform = bm.verts.layers.deform.verify()
@@ -123,34 +213,38 @@ def add_proxy_mesh(obj: bpy.types.Object, collection: bpy.types.Collection) -> b
     bm.free()
     for poly in mesh.polygons:
         poly.use_smooth = True
-    body = bpy.data.objects.new(f"{obj.name} body", mesh)
-    collection.objects.link(body)
-    for name in skeleton.JOINT_NAMES:
-        body.vertex_groups.new(name=name)
-    body.parent = obj
-    mod = body.modifiers.new("Armature", "ARMATURE")
-    mod.object = obj
-    body.color = (0.8, 0.55, 0.4, 1.0)
+    body = _bind(obj, collection, mesh)
+    body["mmd_body"] = "capsules"
     return body
 
 
 def add_result(scene: bpy.types.Scene, result: Result, *, name: str, frame_start: float | None = None,
-               gender: str = "male", proxy_mesh: bool = True) -> tuple[bpy.types.Object, bpy.types.Action]:
+               gender: str = "male", proxy_mesh: bool = True, body: "BodyMesh | None" = None,  # noqa: F821
+               rest: np.ndarray | None = None) -> tuple[bpy.types.Object, bpy.types.Action]:
     """A new collection with a new armature keyed by the result; nothing is left behind if it fails.
 
     The result is resampled by time to the scene's frame rate and starts at frame_start (default: the
-    current frame); the scene's end frame grows to show all of it.
+    current frame); the scene's end frame grows to show all of it. ``body`` (a model.body_mesh.BodyMesh)
+    replaces the default body mesh and its rest joints build the armature; ``rest`` alone sets the skeleton.
+    The result itself (at its own rate) is kept on the armature (see :func:`stored_motion`).
     """
     if frame_start is None:
         frame_start = scene.frame_current
     fps = takes.scene_fps(scene)
+    original = result
     result = resample_result(result, fps)
+    if body is not None:
+        rest = body.rest_joints
     coll = takes.new_collection(scene, f"MMD {name}")
     try:
-        obj = create_armature(scene, f"MMD {name}", gender, coll)
+        obj = create_armature(scene, f"MMD {name}", gender, coll, rest=rest)
         action = write_motion(obj, result, name, frame_start)
+        store_motion(obj, original, frame_start)
         if proxy_mesh:
-            add_proxy_mesh(obj, coll)
+            if body is None:
+                add_proxy_mesh(obj, coll)
+            else:
+                add_proxy_mesh(obj, coll, body)
     except BaseException:
         takes.remove_collection(coll)
         raise
@@ -158,3 +252,34 @@ def add_result(scene: bpy.types.Scene, result: Result, *, name: str, frame_start
     if scene.frame_end < last:
         scene.frame_end = last
     return obj, action
+
+
+MOTION_PROP = "mmd_motion"
+
+
+def store_motion(obj: bpy.types.Object, result: Result, frame_start: float) -> None:
+    """Keep a motion exactly (its own dtype and rate) on the armature, so metrics can be recomputed later."""
+    def arr(t):
+        a = t.detach().cpu().numpy()
+        return np.ascontiguousarray(a.astype(np.float32 if a.dtype == np.float32 else np.float64)).ravel()
+
+    obj[MOTION_PROP] = {"fps": float(result.fps), "frames": int(result.local_rot.shape[0]),
+                        "frame_start": float(frame_start), "local_rot": arr(result.local_rot),
+                        "trans": arr(result.trans)}
+
+
+def stored_motion(obj: bpy.types.Object) -> tuple[Result, float] | None:
+    """(motion as a Result, scene frame it starts at) kept by :func:`store_motion`, or None."""
+    if MOTION_PROP not in obj.keys():
+        return None
+    torch = deps.require_torch()
+    d = obj[MOTION_PROP]
+    n = int(d["frames"])
+
+    def tensor(key: str, shape: tuple[int, ...]):
+        prop = d[key]
+        dtype = np.float32 if getattr(prop, "typecode", "d") == "f" else np.float64
+        return torch.from_numpy(np.array(prop, dtype=dtype, copy=True).reshape(shape))
+
+    res = Result(tensor("local_rot", (n, 22, 3, 3)), tensor("trans", (n, 3)), float(d["fps"]), obj.name)
+    return res, float(d["frame_start"])
