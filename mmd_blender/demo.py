@@ -60,60 +60,25 @@ def _joint_track(result, fps: float):
 
 def _stage(scene, joints) -> None:
     """Floor under the feet, a camera framing the body at the middle frame, Workbench studio look."""
-    import bpy
-    from mathutils import Vector
+    import numpy as np
+
+    from . import staging
 
     mid = joints.shape[0] // 2
     scene.frame_current = scene.frame_start + mid
-    floor_z = float(joints[:, [7, 8, 10, 11], 2].min()) - 0.04
-    lo, hi = joints[:, :, :2].reshape(-1, 2).min(0), joints[:, :, :2].reshape(-1, 2).max(0)
-    centre_xy = (lo + hi) / 2
-    size = float(max(hi - lo) + 4.0)
-    bpy.ops.mesh.primitive_plane_add(size=size, location=(float(centre_xy[0]), float(centre_xy[1]), floor_z))
-    floor = bpy.context.active_object
-    floor.name = "Floor"
-    floor.color = (0.7, 0.72, 0.75, 1.0)
-
-    body = joints[mid]
-    top, bottom = float(body[:, 2].max()) + 0.15, floor_z
-    target = Vector((float(body[:, 0].mean()), float(body[:, 1].mean()), (top + bottom) / 2))
-    cam_data = bpy.data.cameras.new("Camera")
-    cam_data.lens = 50.0
-    cam = bpy.data.objects.new("Camera", cam_data)
-    scene.collection.objects.link(cam)
-    vfov = 2 * math.atan((cam_data.sensor_width * 9 / 16) / 2 / cam_data.lens)
-    dist = (top - bottom) * 0.62 / math.tan(vfov / 2) + 0.3
-    # the body faces -Y at rest: a three-quarter view from the front, slightly above
-    yaw = math.radians(30)
-    cam.location = target + Vector((dist * math.sin(yaw), -dist * math.cos(yaw), 0.12 * dist))
-    cam.rotation_euler = (target - cam.location).to_track_quat("-Z", "Y").to_euler()
-    scene.camera = cam
-
-    scene.render.engine = "BLENDER_WORKBENCH"
-    shading = scene.display.shading
-    shading.light = "STUDIO"
-    shading.color_type = "OBJECT"
-    shading.show_shadows = True
-    shading.show_cavity = True
-    shading.cavity_type = "WORLD"
-    scene.display.shadow_focus = 0.3
-    scene.display.light_direction = (0.4, -0.5, 0.8)
-    world = bpy.data.worlds.new("World")
-    world.color = (0.06, 0.07, 0.09)
-    scene.world = world
-    scene.render.film_transparent = False
+    feet = joints[:, [7, 8, 10, 11]].reshape(-1, 3)
+    staging.add_floor(scene, np.concatenate([joints[mid], feet]), rgba=(0.7, 0.72, 0.75, 1.0), margin=4.0,
+                      below=0.04)
+    staging.add_camera(scene, joints[mid], floor_z=float(feet[:, 2].min()) - 0.04, forward=staging.facing(joints[mid]),
+                       yaw_deg=30.0)
+    staging.studio_look(scene, color_type="OBJECT", world=(0.06, 0.07, 0.09))
 
 
 def render_png(scene, path: Path, width: int = 1280, height: int = 720) -> Path:
     """Workbench still of the current frame."""
-    import bpy
+    from . import staging
 
-    scene.render.resolution_x, scene.render.resolution_y = width, height
-    scene.render.resolution_percentage = 100
-    scene.render.image_settings.file_format = "PNG"
-    scene.render.filepath = str(path)
-    bpy.ops.render.render(write_still=True)
-    return path
+    return staging.render_png(scene, path, width, height)
 
 
 def _make_stand_in_recording(path: Path) -> Path:

@@ -19,7 +19,7 @@ import bpy
 import numpy as np
 from bpy.app.handlers import persistent
 
-from . import anim, deps, ghost, rig, takes
+from . import anim, deps, ghost, rig, staging, takes
 
 PROP = "mmd_heatmap"
 ATTR = "mmd_error"
@@ -401,72 +401,12 @@ def stage_render(scene: bpy.types.Scene, joints: np.ndarray, *, legend: bool = T
     ``joints`` (M, 3) are the world points to frame (both bodies' joints at the frame rendered); the
     camera looks at the front of the body whose SMPL joints come first (rows 0..21).
     """
-    from mathutils import Vector
-
-    floor_z = float(joints[:, 2].min()) - 0.06
-    lo, hi = joints[:, :2].min(0), joints[:, :2].max(0)
-    centre = (lo + hi) / 2
-    mesh = bpy.data.meshes.new("Floor")
-    s = float(max(hi - lo)) + 5.0
-    mesh.from_pydata([(centre[0] - s, centre[1] - s, floor_z), (centre[0] + s, centre[1] - s, floor_z),
-                      (centre[0] + s, centre[1] + s, floor_z), (centre[0] - s, centre[1] + s, floor_z)], [],
-                     [(0, 1, 2, 3)])
-    floor = bpy.data.objects.new("Floor", mesh)
-    scene.collection.objects.link(floor)
-    fc = floor.data.color_attributes.new("floor", "FLOAT_COLOR", "POINT")
-    fc.data.foreach_set("color", np.tile(np.array([0.33, 0.34, 0.36, 1.0], dtype=np.float32), 4))
-
-    top = float(joints[:, 2].max()) + 0.2
-    target = Vector((float(centre[0]), float(centre[1]), (top + floor_z) / 2))
-    cam_data = bpy.data.cameras.new("Camera")
-    cam_data.lens = 50.0
-    cam = bpy.data.objects.new("Camera", cam_data)
-    scene.collection.objects.link(cam)
-    aspect = scene.render.resolution_y / scene.render.resolution_x
-    vfov = 2 * math.atan(cam_data.sensor_width * aspect / 2 / cam_data.lens)
-    hfov = 2 * math.atan(cam_data.sensor_width / 2 / cam_data.lens)
-    width = float(max(hi - lo)) + 0.8
-    dist = max((top - floor_z) * 0.65 / math.tan(vfov / 2), width * 0.6 / math.tan(hfov / 2)) + 0.5
-    forward = _facing(joints)
-    yaw = math.radians(25)
-    side = Vector((-forward.y, forward.x, 0.0))
-    view = (forward * math.cos(yaw) + side * math.sin(yaw)).normalized()
-    cam.location = target + view * dist + Vector((0, 0, 0.15 * dist))
-    cam.rotation_euler = (target - cam.location).to_track_quat("-Z", "Y").to_euler()
-    scene.camera = cam
-
-    scene.render.engine = "BLENDER_WORKBENCH"
-    sh = scene.display.shading
-    sh.light = "STUDIO"
-    sh.color_type = "VERTEX"
-    sh.show_shadows = True
-    sh.show_cavity = True
-    sh.cavity_type = "WORLD"
-    scene.display.shadow_focus = 0.2
-    scene.display.light_direction = (0.35, -0.45, 0.82)
-    world = bpy.data.worlds.new("World")
-    world.color = (0.045, 0.05, 0.06)
-    scene.world = world
-    scene.render.film_transparent = False
-    scene.view_settings.view_transform = "Standard"  # the map's sRGB colours as they are (no AgX tone mapping)
-    scene.view_settings.look = "None"
+    staging.add_floor(scene, joints, below=0.06)
+    cam = staging.add_camera(scene, joints, floor_z=float(joints[:, 2].min()) - 0.06, forward=staging.facing(joints))
+    staging.studio_look(scene, color_type="VERTEX", world=(0.045, 0.05, 0.06))
     if legend:
         add_legend(scene, cam)
     return cam
-
-
-def _facing(joints: np.ndarray) -> "Vector":  # noqa: F821
-    """Ground-plane direction the first body faces (hip line x up); -Y (SMPL rest) as a fallback."""
-    from mathutils import Vector
-
-    if joints.shape[0] >= 3:
-        left_right = joints[1] - joints[2]
-        f = np.cross(left_right, [0.0, 0.0, 1.0])
-        f[2] = 0.0
-        if np.linalg.norm(f) > 1e-6:
-            f /= np.linalg.norm(f)
-            return Vector((float(f[0]), float(f[1]), 0.0))
-    return Vector((0.0, -1.0, 0.0))
 
 
 def add_legend(scene: bpy.types.Scene, cam: bpy.types.Object, steps: int = 48) -> bpy.types.Object:
@@ -516,15 +456,9 @@ def add_legend(scene: bpy.types.Scene, cam: bpy.types.Object, steps: int = 48) -
 
 def render_png(scene: bpy.types.Scene, path: str | Path, frame: int, width: int = 1280, height: int = 720) -> Path:
     """Render one frame (the handler recolours it first) to a PNG."""
-    scene.render.resolution_x, scene.render.resolution_y = width, height
-    scene.render.resolution_percentage = 100
-    scene.render.image_settings.file_format = "PNG"
-    scene.render.image_settings.compression = 90  # lossless either way; the wire ghost compresses poorly
-    scene.render.filepath = str(path)
     scene.frame_set(int(frame))
     update_scene(scene)
-    bpy.ops.render.render(write_still=True)
-    return Path(path)
+    return staging.render_png(scene, path, width, height)
 
 
 # --------------------------------------------------------------------------------------------------

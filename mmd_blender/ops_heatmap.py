@@ -336,9 +336,11 @@ def menu_import(self: bpy.types.Menu, _context: bpy.types.Context) -> None:
     self.layout.operator(MMD_OT_benchmark.bl_idname, text="Benchmark Ground Truth for MMD (.npz, .bvh)")
 
 
+_register_classes, _unregister_classes = bpy.utils.register_classes_factory(CLASSES)
+
+
 def register() -> None:
-    for c in CLASSES:
-        bpy.utils.register_class(c)
+    _register_classes()
     bpy.types.TOPBAR_MT_file_import.append(menu_import)
     heatmap.register()
 
@@ -346,5 +348,4 @@ def register() -> None:
 def unregister() -> None:
     heatmap.unregister()
     bpy.types.TOPBAR_MT_file_import.remove(menu_import)
-    for c in reversed(CLASSES):
-        bpy.utils.unregister_class(c)
+    _unregister_classes()

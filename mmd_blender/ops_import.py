@@ -220,13 +220,14 @@ def menu_import(self: bpy.types.Menu, _context: bpy.types.Context) -> None:
     self.layout.operator(MMD_OT_import_amass.bl_idname, text="AMASS Ground Truth for MMD (.npz)")
 
 
+_register_classes, _unregister_classes = bpy.utils.register_classes_factory(CLASSES)
+
+
 def register() -> None:
-    for c in CLASSES:
-        bpy.utils.register_class(c)
+    _register_classes()
     bpy.types.TOPBAR_MT_file_import.append(menu_import)
 
 
 def unregister() -> None:
     bpy.types.TOPBAR_MT_file_import.remove(menu_import)
-    for c in reversed(CLASSES):
-        bpy.utils.unregister_class(c)
+    _unregister_classes()

@@ -137,11 +137,4 @@ class MMD_OT_check_torch(bpy.types.Operator):
 CLASSES = (MMD_OT_install_torch, MMD_OT_check_torch)
 
 
-def register() -> None:
-    for c in CLASSES:
-        bpy.utils.register_class(c)
-
-
-def unregister() -> None:
-    for c in reversed(CLASSES):
-        bpy.utils.unregister_class(c)
+register, unregister = bpy.utils.register_classes_factory(CLASSES)

@@ -142,11 +142,4 @@ def draw_legend(layout: bpy.types.UILayout, s: "bpy.types.PropertyGroup") -> Non
 CLASSES = (MMD_PT_main, MMD_PT_heatmap)
 
 
-def register() -> None:
-    for c in CLASSES:
-        bpy.utils.register_class(c)
-
-
-def unregister() -> None:
-    for c in reversed(CLASSES):
-        bpy.utils.unregister_class(c)
+register, unregister = bpy.utils.register_classes_factory(CLASSES)

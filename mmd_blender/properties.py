@@ -86,13 +86,14 @@ for _k in range(LEGEND_STEPS):
 CLASSES = (MMDSceneSettings,)
 
 
+_register_classes, _unregister_classes = bpy.utils.register_classes_factory(CLASSES)
+
+
 def register() -> None:
-    for c in CLASSES:
-        bpy.utils.register_class(c)
+    _register_classes()
     bpy.types.Scene.mmd = bpy.props.PointerProperty(type=MMDSceneSettings)
 
 
 def unregister() -> None:
     del bpy.types.Scene.mmd
-    for c in reversed(CLASSES):
-        bpy.utils.unregister_class(c)
+    _unregister_classes()
