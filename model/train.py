@@ -212,22 +212,39 @@ def main(argv: list[str] | None = None) -> int:
         bar.close()
     save_checkpoint(ckpt_path, model, ema, opt, step, mean, std, cfg, history)
     plot_history(history, out / "loss.png")
-    final = build_denoiser(cfg)
-    final.load_state_dict(ema.shadow)
+    final, choice = pick_final_weights(model, ema, diffusion, val_batches, mean, std, device)
     meta = {
         "data": "Bandai Namco Research Motion Dataset 2 (train split, splits/bandai_train.txt), retargeted to SMPL, 60 fps",
         "licence": "CC BY-NC 4.0 (non-commercial)",
         "licence_note": LICENCE_NOTE,
         "steps": step, "batch": args.batch, "lr": args.lr, "weight_decay": args.weight_decay, "ema": args.ema,
         "train_minutes": round((time.time() - t0) / 60, 1), "device": device, "config_name": args.config,
+        **choice,
     }
     path = save_weights(out / "final.safetensors", final, cfg, mean, std, meta)
     print(f"exported {path}")
     return 0
 
 
+def pick_final_weights(model, ema: EMA, diffusion: Diffusion, val_batches, mean, std, device) -> tuple[torch.nn.Module, dict]:
+    """The raw or the EMA weights, whichever has the lower validation loss.
+
+    EMA helps long runs; in a short CPU run (a few thousand steps) a 0.999 EMA still averages in
+    early, worse weights (measured: validation 0.145 EMA vs 0.104 raw after 2,478 steps).
+    """
+    raw = validation_loss(model, diffusion, val_batches, mean, std, device)
+    final = build_denoiser(model.cfg)
+    final.load_state_dict(ema.shadow)
+    final.to(device)
+    smooth = validation_loss(final, diffusion, val_batches, mean, std, device)
+    if raw < smooth:
+        final.load_state_dict(model.state_dict())
+    choice = {"weights": "raw" if raw < smooth else "ema", "val_loss_raw": round(raw, 5), "val_loss_ema": round(smooth, 5)}
+    return final.cpu(), choice
+
+
 def export_checkpoint(run_dir: str | Path, target: str | Path, data_note: str | None = None) -> Path:
-    """Export the EMA weights of a run's latest checkpoint (e.g. while it is still training)."""
+    """Export a run's latest checkpoint (e.g. while it is still training): raw or EMA weights, by validation loss."""
     run_dir = Path(run_dir)
     info = json.loads((run_dir / "config.json").read_text())
     cfg = ModelConfig.from_dict(info["config"])
@@ -235,15 +252,17 @@ def export_checkpoint(run_dir: str | Path, target: str | Path, data_note: str | 
     ema = EMA(model, 0.0)
     opt = torch.optim.AdamW(model.parameters())
     step, mean, std, history = load_checkpoint(run_dir / "checkpoint.safetensors", model, ema, opt)
-    model.load_state_dict(ema.shadow)
+    from .dataset import WindowSampler
     args = info.get("args", {})
+    val = WindowSampler(args["data"], "val", window=cfg.window, batch=args.get("batch", 32), seed=99, augment=False)
+    model, choice = pick_final_weights(model, ema, Diffusion(), [val.sample() for _ in range(8)], mean, std, "cpu")
     meta = {
         "data": data_note or "Bandai Namco Research Motion Dataset 2 (train split, splits/bandai_train.txt), "
                              "retargeted to SMPL, 60 fps",
         "licence": "CC BY-NC 4.0 (non-commercial)", "licence_note": LICENCE_NOTE, "steps": step,
         "batch": args.get("batch"), "lr": args.get("lr"), "weight_decay": args.get("weight_decay"),
         "ema": args.get("ema"), "config_name": args.get("config"),
-        "train_minutes": round(history[-1].get("time", 0) / 60, 1) if history else None,
+        "train_minutes": round(history[-1].get("time", 0) / 60, 1) if history else None, **choice,
     }
     return save_weights(target, model, cfg, mean, std, meta)
 
