@@ -8,15 +8,19 @@ N = 16 SSM state size, G = number of scan directions (2 = bidirectional, 1 = for
 """
 from __future__ import annotations
 
+import contextlib
 import math
+import os
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from . import scan_cpu
 from .features import POSE_DIM, SPARSE_DIM
-from .scan import selective_scan
+from .scan import mamba_ssm_available, selective_scan
 
 Tensor = torch.Tensor
 
@@ -52,6 +56,50 @@ def agrol_config(**overrides) -> ModelConfig:
     base = dict(arch="mlp", latent=512, window=196, blocks=[12], mlp_layers=12)
     base.update(overrides)
     return ModelConfig(**base)
+
+
+# ----------------------------------------------------------------------------- inference fast path
+
+# Without autograd, MambaLayer/MambaModule run a fused forward (same parameters, same outputs to float
+# rounding; tests/test_network_fast.py): on the CPU, per module, the compiled kernels of scan_cpu do the
+# residual + RMSNorm of both directions in one pass, conv+SiLU in one, and dt_proj+softplus, the scan,
+# the D skip and the SiLU(z) gate in one, with no tensor flips (direction 1 runs backwards in time
+# inside the kernels) and one matmul for both out_projs and their sum; float32 or bf16 autocast. On
+# CUDA with mamba_ssm: its fused selective_scan_fn, one call per direction. MMD_NO_FUSED=1 or
+# fused_inference(False) selects the plain-torch forward (the training path) everywhere.
+_FUSED = {"enabled": not os.environ.get("MMD_NO_FUSED")}
+
+
+@contextlib.contextmanager
+def fused_inference(enabled: bool) -> Iterator[None]:
+    """Temporarily allow (True) or forbid (False) the fused no-grad forward."""
+    prev = _FUSED["enabled"]
+    _FUSED["enabled"] = bool(enabled)
+    try:
+        yield
+    finally:
+        _FUSED["enabled"] = prev
+
+
+def _fused_mode(x: Tensor, scan_path: str, N: int) -> str | None:
+    """'cpu' / 'cuda' when the fused no-grad forward applies to x, else None."""
+    if not _FUSED["enabled"] or torch.is_grad_enabled():
+        return None
+    if x.device.type == "cpu":
+        ok = scan_path in ("auto", "fast", "kernel") and scan_cpu.fused_usable(x, N)
+        return "cpu" if ok else None
+    if x.is_cuda and scan_path in ("auto", "cuda") and mamba_ssm_available():
+        return "cuda"
+    return None
+
+
+def _cpu_autocast_dtype() -> torch.dtype:
+    """bfloat16 inside CPU bf16 autocast (the in_proj matmul would cast to it anyway), else float32."""
+    try:
+        on, dtype = torch.is_autocast_enabled("cpu"), torch.get_autocast_dtype("cpu")
+    except (TypeError, AttributeError):  # torch < 2.4
+        on, dtype = torch.is_autocast_cpu_enabled(), torch.get_autocast_cpu_dtype()
+    return torch.bfloat16 if on and dtype == torch.bfloat16 else torch.float32
 
 
 # ----------------------------------------------------------------------------- building pieces
@@ -114,8 +162,66 @@ class MambaLayer(nn.Module):
         self.D = nn.Parameter(torch.ones(G, E))
         self.out_proj = GroupedLinear(G, E, d_model, bias=False)
 
-    def forward(self, u: Tensor) -> Tensor:
-        """u: (G, B, L, d_model), already flipped for g > 0 -> (G, B, L, d_model)."""
+    def forward(self, u: Tensor, flip_inside: bool = False) -> Tensor:
+        """u: (G, B, L, d_model), already flipped for g > 0 -> (G, B, L, d_model).
+
+        With ``flip_inside`` the groups g > 0 come and go in the original time order and the layer
+        treats them as time-flipped itself: the same result as flipping them before and after.
+        """
+        mode = _fused_mode(u, self.scan_path, self.N)
+        if mode == "cpu":
+            return self._forward_fused_cpu(u, 1 if flip_inside else self.G, sum_groups=False)
+        if flip_inside and self.G > 1:
+            u = torch.cat([u[:1], u[1:].flip(2)])
+        y = self._forward_cuda(u) if mode == "cuda" else self._forward_plain(u)
+        if flip_inside and self.G > 1:
+            y = torch.cat([y[:1], y[1:].flip(2)])
+        return y
+
+    def _forward_fused_cpu(self, u: Tensor, reverse_from: int, sum_groups: bool) -> Tensor:
+        """No-grad CPU forward through the compiled kernels; groups >= reverse_from run time-reversed.
+
+        Returns (G, B, L, d_model), or with ``sum_groups`` the sum over groups (B, L, d_model) from one
+        matmul over the groups' channels side by side (out_proj has no bias).
+        """
+        G, B, L, _ = u.shape
+        E, R = self.E, self.R
+        xz = self.in_proj(u)                                        # (G, B, L, 2E)
+        x = scan_cpu.conv_silu(xz, E, self.conv_weight, self.conv_bias, reverse_from)  # (G, B, L, E)
+        dbc = self.x_proj(x)                                        # (G, B, L, R + 2N)
+        A = -torch.exp(self.A_log)                                  # (G, E, N)
+        # (scan(x, softplus(dt_proj(dt)), A, B, C) + D x) * SiLU(z), dt_proj inside the kernel
+        y = scan_cpu.scan_fused(x, dbc, R, self.dt_proj.weight, self.dt_proj.bias, A, self.D, xz, reverse_from,
+                                side_by_side=sum_groups)
+        if not sum_groups:
+            return self.out_proj(y)
+        w = self.out_proj.weight.reshape(G * E, self.d_model)       # (G*E, d): [W_0; W_1] stacked
+        return torch.matmul(y, w.to(y.dtype))                       # sum_g y_g W_g
+
+    def _forward_cuda(self, u: Tensor) -> Tensor:
+        """No-grad CUDA forward: mamba_ssm's fused scan (softplus, D skip and SiLU(z) gate inside), per group."""
+        from mamba_ssm.ops.selective_scan_interface import selective_scan_fn
+
+        G, B, L, _ = u.shape
+        E, R, N = self.E, self.R, self.N
+        xz = self.in_proj(u)
+        x, z = xz[..., :E], xz[..., E:]
+        x = x.permute(1, 0, 3, 2).reshape(B, G * E, L)
+        x = F.conv1d(F.pad(x, (self.conv_weight.shape[-1] - 1, 0)), self.conv_weight, self.conv_bias, groups=G * E)
+        x = F.silu(x).reshape(B, G, E, L).permute(1, 0, 3, 2)       # (G, B, L, E)
+        dbc = self.x_proj(x)
+        dt = self.dt_proj(dbc[..., :R])
+        A = -torch.exp(self.A_log.float())
+        ys = []
+        for g in range(G):  # one A per call: no per-sample A (and no host sync, so CUDA graphs can capture it)
+            ch = lambda t: t[g].transpose(1, 2).contiguous()  # noqa: E731  (B, L, C) -> (B, C, L)
+            y = selective_scan_fn(ch(x), ch(dt), A[g].contiguous(), ch(dbc[..., R:R + N]), ch(dbc[..., R + N:]),
+                                  self.D[g].float(), z=ch(z), delta_softplus=True)
+            ys.append(y.transpose(1, 2))
+        return self.out_proj(torch.stack(ys))
+
+    def _forward_plain(self, u: Tensor) -> Tensor:
+        """The reference forward in torch ops (autograd, any device, any scan path)."""
         G, B, L, _ = u.shape
         E, N, R = self.E, self.N, self.R
         xz = self.in_proj(u)                                        # (G, B, L, 2E)
@@ -153,6 +259,8 @@ class MambaModule(nn.Module):
     def forward(self, h: Tensor, r: Tensor | None, emb: Tensor) -> tuple[Tensor, Tensor]:
         """h, r: (B, L, d); emb: (B, 1, emb_dim) -> new (h, r)."""
         e = self.emb_fc(F.silu(emb).unsqueeze(0).expand(self.G, *emb.shape))  # (G, B, 1, d)
+        if _fused_mode(h, self.mixer.scan_path, self.mixer.N) == "cpu":
+            return self._forward_fused_cpu(h, r, e)
         hg = h.unsqueeze(0) + e                                               # (G, B, L, d)
         rg = hg if r is None else r.unsqueeze(0) + hg
         x = self.norm(rg)
@@ -162,6 +270,19 @@ class MambaModule(nn.Module):
         if self.G == 2:
             return y[0] + y[1].flip(1), rg[0] + rg[1]
         return y[0], rg[0]
+
+    def _forward_fused_cpu(self, h: Tensor, r: Tensor | None, e: Tensor) -> tuple[Tensor, Tensor]:
+        """forward() without autograd through the compiled kernels: fewer passes, no flips.
+
+        One kernel pass for (h + r) + e_g (instead of r + (h + e_g): float rounding only), the groups'
+        RMSNorms and the new residual stream (reading the spatial modules' transposed views in place);
+        the mixer runs direction 1 backwards in time itself and sums the directions' out_proj in one
+        matmul.
+        """
+        x, r_new = scan_cpu.module_pre(h, r, e[:, :, 0], self.norm.weight, self.norm.eps,
+                                       _cpu_autocast_dtype())                   # norm(rg) (G, B, L, d), sum_g rg
+        y = self.mixer._forward_fused_cpu(x, reverse_from=1, sum_groups=True)  # sum over directions
+        return y, r_new
 
 
 class MotionMambaBlock(nn.Module):

@@ -12,15 +12,18 @@ Paths:
 - "reference": a plain per-step loop under autograd. Slow; kept as the ground truth for tests.
 - "kernel" (CPU default): scan_kernel.c compiled at first use (model/scan_cpu.py): the state of a
   block of channels stays in cache for the whole sequence; analytic reverse-scan backward.
-- "torch": pure torch on any device: one fused multiply-add per step with no autograd graph, the
-  exp and the products with B and C as a few large batched ops, analytic reverse-scan backward in a
-  custom autograd.Function. The fallback where no C compiler exists (e.g. a user's Blender).
+- "torch": pure torch on any device, no per-step autograd graph, analytic reverse-scan backward in a
+  custom autograd.Function. CPU forward: time in cache-sized chunks, per chunk the exp and the
+  products with B and C as one op each and one in-place multiply-add per step (_scan_time_chunks);
+  elsewhere, and in the backward, whole-sequence tensors with the recurrence in about 2 sqrt(L) ops
+  (_chunked_scan). The fallback where no C compiler exists (e.g. a user's Blender on Windows).
 - "cuda": the mamba_ssm kernel, used only when it is installed and the tensors are on a GPU.
 "fast" picks "kernel" when it is usable for the tensors, else "torch".
 """
 from __future__ import annotations
 
 import importlib.util
+import math
 from functools import lru_cache
 
 import torch
@@ -46,7 +49,8 @@ def selective_scan(x: Tensor, delta: Tensor, A: Tensor, Bm: Tensor, Cm: Tensor, 
     if path == "kernel":
         y = scan_cpu.KernelScan.apply(x, delta, _per_sample(A, x.shape[0]), Bm, Cm)
     elif path == "torch":
-        y = _TorchScan.apply(x, delta, _per_sample(A, x.shape[0]), Bm, Cm)
+        grad = torch.is_grad_enabled() and any(t.requires_grad for t in (x, delta, A, Bm, Cm))
+        y = _TorchScan.apply(x, delta, _per_sample(A, x.shape[0]), Bm, Cm, grad)
     elif path == "reference":
         y = selective_scan_reference(x, delta, A, Bm, Cm)
     elif path == "cuda":
@@ -75,54 +79,113 @@ def selective_scan_reference(x: Tensor, delta: Tensor, A: Tensor, Bm: Tensor, Cm
 
 
 class _TorchScan(torch.autograd.Function):
-    """Forward recurrence and analytic reverse-scan backward, both without a per-step graph."""
+    """Forward recurrence and analytic reverse-scan backward, both chunked in time without a per-step graph."""
 
     @staticmethod
-    def forward(ctx, x: Tensor, delta: Tensor, A: Tensor, Bm: Tensor, Cm: Tensor) -> Tensor:
-        # time-major copies so each step touches one contiguous (B, E, N) block
-        dt = delta.transpose(0, 1)                               # (L, B, E)
-        dA = torch.exp(dt.unsqueeze(-1) * A.unsqueeze(0))        # (L, B, E, N)
-        dBx = (dt * x.transpose(0, 1)).unsqueeze(-1) * Bm.transpose(0, 1).unsqueeze(2)  # (L, B, E, N)
-        hs = _recurrence(dA, dBx)                                # (L, B, E, N)
-        C = Cm.transpose(0, 1)                                   # (L, B, N)
-        y = torch.matmul(hs, C.unsqueeze(-1)).squeeze(-1)        # (L, B, E)
-        ctx.save_for_backward(x, delta, A, Bm, C, dA, hs)
-        return y.transpose(0, 1)
+    def forward(ctx, x: Tensor, delta: Tensor, A: Tensor, Bm: Tensor, Cm: Tensor, keep: bool) -> Tensor:
+        """keep: autograd will call backward (the states are kept for it; not under no_grad)."""
+        if x.device.type == "cpu":
+            y, hs = _scan_time_chunks(x, delta, A, Bm, Cm, keep_states=keep)
+        else:
+            dA = torch.exp(delta.unsqueeze(-1) * A.unsqueeze(1))              # (B, L, E, N)
+            dBx = (delta * x).unsqueeze(-1) * Bm.unsqueeze(2)                 # (B, L, E, N)
+            hs = _chunked_scan(dA, dBx)                                       # (B, L, E, N), overwrites dBx
+            y = torch.matmul(hs, Cm.unsqueeze(-1)).squeeze(-1)                # (B, L, E) = sum_n h C
+        if keep:
+            ctx.save_for_backward(x, delta, A, Bm, Cm, hs)
+        return y
 
     @staticmethod
     def backward(ctx, gy: Tensor):
-        x, delta, A, Bm, C, dA, hs = ctx.saved_tensors
-        gy = gy.transpose(0, 1)                                  # (L, B, E)
-        gC = torch.matmul(gy.unsqueeze(-2), hs).squeeze(-2)      # (L, B, N)
-        # dh_t = gy_t C_t + dA_{t+1} dh_{t+1}, run backwards in time
-        gh = _recurrence(dA, gy.unsqueeze(-1) * C.unsqueeze(-2), reverse=True)  # (L, B, E, N)
-        # through h_t = dA_t h_{t-1} + dBx_t
-        h_prev = torch.cat([torch.zeros_like(hs[:1]), hs[:-1]], dim=0)
-        g_ddA = gh * h_prev * dA                                 # d/d(delta*A) of exp
-        dt = delta.transpose(0, 1)
-        xt = x.transpose(0, 1)
-        Bt = Bm.transpose(0, 1)
-        ghB = torch.matmul(gh, Bt.unsqueeze(-1)).squeeze(-1)     # (L, B, E) = sum_n gh * B
-        g_delta = (g_ddA * A.unsqueeze(0)).sum(-1) + ghB * xt
-        g_x = ghB * dt
-        g_A = (g_ddA * dt.unsqueeze(-1)).sum(0)                  # (B, E, N)
-        g_B = torch.matmul((dt * xt).unsqueeze(-2), gh).squeeze(-2)  # (L, B, N)
-        return (g_x.transpose(0, 1), g_delta.transpose(0, 1), g_A, g_B.transpose(0, 1), gC.transpose(0, 1))
+        x, delta, A, Bm, Cm, hs = ctx.saved_tensors
+        gy = gy.contiguous()
+        gC = torch.matmul(gy.unsqueeze(-2), hs).squeeze(-2)                   # (B, L, N)
+        # dh_t = gy_t C_t + dA_{t+1} dh_{t+1}: a forward scan over the time-flipped sequence, built from
+        # flipped (B, L, E) inputs so only the result is flipped at full (B, L, E, N) size
+        d_next = torch.cat([delta[:, 1:], torch.zeros_like(delta[:, :1])], dim=1).flip(1)  # delta_{t+1}, flipped
+        a_rev = torch.exp(d_next.unsqueeze(-1) * A.unsqueeze(1))
+        a_rev[:, 0] = 0.0                                                     # nothing after the last step
+        b_rev = gy.flip(1).unsqueeze(-1) * Cm.flip(1).unsqueeze(2)
+        gh = _chunked_scan(a_rev, b_rev).flip(1)                              # (B, L, E, N)
+        dA = torch.exp(delta.unsqueeze(-1) * A.unsqueeze(1))
+        # through h_t = dA_t h_{t-1} + dBx_t; d/d(delta*A) of exp is gh * h_{t-1} * dA
+        g_ddA = dA.mul_(gh)
+        g_ddA[:, 1:].mul_(hs[:, :-1])
+        g_ddA[:, 0] = 0.0
+        ghB = torch.matmul(gh, Bm.unsqueeze(-1)).squeeze(-1)                 # (B, L, E) = sum_n gh B
+        g_delta = (g_ddA * A.unsqueeze(1)).sum(-1) + ghB * x                 # A is per sample (B, E, N)
+        g_x = ghB * delta
+        g_A = torch.einsum("ble,blen->ben", delta, g_ddA)                     # (B, E, N)
+        g_B = torch.matmul((delta * x).unsqueeze(-2), gh).squeeze(-2)         # (B, L, N)
+        return g_x, g_delta, g_A, g_B, gC, None
 
 
-def _recurrence(a: Tensor, b: Tensor, reverse: bool = False) -> Tensor:
-    """h_t = a_t * h_{t-1} + b_t over dim 0 (or h_t = a_{t+1} * h_{t+1} + b_t when reverse)."""
-    h = torch.empty_like(b)
-    L = b.shape[0]
-    if not reverse:
-        h[0] = b[0]
-        for t in range(1, L):
-            torch.addcmul(b[t], a[t], h[t - 1], out=h[t])
-    else:
-        h[L - 1] = b[L - 1]
-        for t in range(L - 2, -1, -1):
-            torch.addcmul(b[t], a[t + 1], h[t + 1], out=h[t])
-    return h
+# The CPU forward walks time in chunks whose (B, K, E, N) tensors hold about this many values
+# (512 KB, cache-resident): per chunk the decays exp(delta A) and the inputs delta x B are computed in
+# one op each and y = <h, C> in one matmul; inside it one in-place multiply-add per step.
+CHUNK_VALUES = 1 << 17
+
+
+def _scan_time_chunks(x: Tensor, delta: Tensor, A: Tensor, Bm: Tensor, Cm: Tensor,
+                   keep_states: bool) -> tuple[Tensor, Tensor | None]:
+    """The recurrence in cache-sized time chunks, one multiply-add per step (no graph).
+
+    Returns y (B, L, E) and, with keep_states, every state (B, L, E, N) for the backward.
+    """
+    B, L, E = x.shape
+    N = A.shape[-1]
+    K = max(1, min(L, CHUNK_VALUES // max(1, B * E * N)))
+    dx = delta * x
+    y = torch.empty(B, L, E, dtype=x.dtype, device=x.device)
+    hs = torch.empty(B, L, E, N, dtype=x.dtype, device=x.device) if keep_states else None
+    buf = None if keep_states else torch.empty(B, K, E, N, dtype=x.dtype, device=x.device)
+    a = torch.empty(B, K, E, N, dtype=x.dtype, device=x.device)
+    At = A.unsqueeze(1)                                    # (B, 1, E, N)
+    carry = None
+    for t0 in range(0, L, K):
+        k = min(K, L - t0)
+        h = hs[:, t0:t0 + k] if hs is not None else buf[:, :k]
+        ak = a[:, :k]
+        torch.mul(delta[:, t0:t0 + k].unsqueeze(-1), At, out=ak)
+        ak.exp_()
+        torch.mul(dx[:, t0:t0 + k].unsqueeze(-1), Bm[:, t0:t0 + k].unsqueeze(2), out=h)  # inputs first
+        if carry is not None:
+            h[:, 0].addcmul_(ak[:, 0], carry)
+        for j in range(1, k):
+            h[:, j].addcmul_(ak[:, j], h[:, j - 1])
+        y[:, t0:t0 + k] = torch.matmul(h, Cm[:, t0:t0 + k].unsqueeze(-1)).squeeze(-1)
+        carry = h[:, k - 1] if hs is not None else h[:, k - 1].clone()
+    return y, hs
+
+
+def _chunked_scan(a: Tensor, b: Tensor, chunk: int | None = None) -> Tensor:
+    """h_t = a_t * h_{t-1} + b_t along dim 1 of (B, L, ...) tensors (h_{-1} = 0), in b's memory.
+
+    Time is cut into chunks of K ~ sqrt(L) steps: a K-step recurrence runs in all chunks at once, a
+    second one carries each chunk's last state into the next, and one broadcast multiply-add adds the
+    carried state times the chunk's running product of a. About 2 sqrt(L) small ops instead of L.
+    """
+    B, L = b.shape[:2]
+    K = chunk or max(1, math.isqrt(L - 1) + 1 if L > 1 else 1)
+    nC = -(-L // K)
+    if nC * K != L:  # pad with a = 1, b = 0 (the state passes through unchanged)
+        pad = nC * K - L
+        a = torch.cat([a, a.new_ones((B, pad) + a.shape[2:])], dim=1)
+        b = torch.cat([b, b.new_zeros((B, pad) + b.shape[2:])], dim=1)
+    a = a.contiguous()
+    b = b.contiguous()
+    av = a.view(B, nC, K, *a.shape[2:])
+    h = b.view(B, nC, K, *b.shape[2:])
+    for k in range(1, K):                         # local recurrences, every chunk at once
+        h[:, :, k].addcmul_(av[:, :, k], h[:, :, k - 1])
+    if nC > 1:
+        P = torch.cumprod(av, dim=2)              # product of a from the chunk's start to k
+        carry = h[:, :, K - 1].clone()            # (B, nC, ...) last local state of each chunk
+        for j in range(1, nC):                    # true last state of chunk j
+            carry[:, j].addcmul_(P[:, j, K - 1], carry[:, j - 1])
+        h[:, 1:].addcmul_(P[:, 1:], carry[:, :-1].unsqueeze(2))
+    out = h.view(B, nC * K, *b.shape[2:])
+    return out[:, :L] if nC * K != L else out
 
 
 @lru_cache(maxsize=1)

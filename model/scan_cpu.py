@@ -5,6 +5,11 @@ step is a few small kernels (measured: a 96-step scan spent most of its time in 
 in memory traffic for (L, B, E, N) intermediates). In C the state of a block of channels stays in
 cache for the whole sequence. When no compiler is available (e.g. inside a user's Blender), callers
 fall back to the pure-torch path; the result is the same to float rounding.
+
+Besides the scan with its backward (KernelScan), the library holds the no-grad inference kernels that
+network.py's fast path runs for a whole Mamba module: module_pre (residual + RMSNorm of every
+direction), conv_silu (depthwise causal conv + SiLU) and scan_fused (dt_proj + softplus, scan, D skip,
+SiLU(z) gate), float32 or bfloat16 in and out.
 """
 from __future__ import annotations
 
@@ -61,18 +66,24 @@ def load() -> ctypes.CDLL | None:
             _failed = "no C compiler found"
             return None
         src = _SOURCE.read_bytes()
-        flags = ["-O3", "-march=native", "-mprefer-vector-width=512", "-ffast-math", "-fopenmp", "-shared", "-fPIC"]
-        key = hashlib.sha256(src + " ".join(flags).encode() + os.uname().machine.encode()).hexdigest()[:16]
+        flags = ["-O3", "-march=native", "-ffast-math", "-fopenmp", "-fPIC"]
+        if os.uname().machine in ("x86_64", "AMD64"):
+            flags.insert(2, "-mprefer-vector-width=512")  # an x86 option; where AVX-512 exists, use all of it
+        # Compile with -ffast-math but link without it: linking with it adds crtfastmath.o, whose
+        # constructor turns on flush-to-zero / denormals-are-zero for the whole process on load.
+        link = ["-shared", "-fopenmp"]
+        key = hashlib.sha256(src + " ".join(flags + link).encode() + os.uname().machine.encode()).hexdigest()[:16]
         target = _cache_dir() / f"scan_{key}.so"
         if not target.exists():
             target.parent.mkdir(parents=True, exist_ok=True)
             with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
-                out = Path(tmp) / "scan.so"
-                proc = subprocess.run([cc, *flags, str(_SOURCE), "-o", str(out), "-lm"],
-                                      capture_output=True, text=True)
-                if proc.returncode != 0:
-                    _failed = f"compiling {_SOURCE.name} failed: {proc.stderr.strip().splitlines()[-1:]}"
-                    return None
+                obj, out = Path(tmp) / "scan.o", Path(tmp) / "scan.so"
+                steps = ([cc, *flags, "-c", str(_SOURCE), "-o", str(obj)], [cc, *link, str(obj), "-o", str(out), "-lm"])
+                for cmd in steps:
+                    proc = subprocess.run(cmd, capture_output=True, text=True)
+                    if proc.returncode != 0:
+                        _failed = f"compiling {_SOURCE.name} failed: {proc.stderr.strip().splitlines()[-1:]}"
+                        return None
                 os.replace(out, target)  # atomic: concurrent builders never see half a file
         try:
             lib = ctypes.CDLL(str(target))
@@ -82,7 +93,12 @@ def load() -> ctypes.CDLL | None:
         p, n = ctypes.c_void_p, ctypes.c_long
         lib.scan_forward.argtypes = [p] * 6 + [n] * 4
         lib.scan_backward.argtypes = [p] * 13 + [n] * 4
-        lib.scan_forward.restype = lib.scan_backward.restype = None
+        lib.mamba_conv_silu.argtypes = [p, n, p, p, p] + [n] * 7
+        lib.mamba_scan_fused.argtypes = [p, p, n, n, p, p, p, p, p, n, p] + [n] * 10
+        lib.mamba_module_pre.argtypes = [p, n, n, n, p, n, n, n, p, p, ctypes.c_float, p, p] + [n] * 6
+        for fn in (lib.scan_forward, lib.scan_backward, lib.mamba_conv_silu, lib.mamba_scan_fused,
+                   lib.mamba_module_pre):
+            fn.restype = None
         _lib = lib
         return lib
 
@@ -135,3 +151,84 @@ class KernelScan(torch.autograd.Function):
 def usable_for(x: Tensor, A: Tensor) -> bool:
     return (x.device.type == "cpu" and x.dtype == torch.float32 and A.shape[-1] <= MAX_STATE
             and available())
+
+
+_IO_DTYPES = (torch.float32, torch.bfloat16)
+
+
+def _io(t: Tensor, dtype: torch.dtype) -> Tensor:
+    """t in the kernels' I/O dtype, dense (the kernels read raw memory)."""
+    t = t if t.dtype == dtype else t.to(dtype)
+    return t if t.is_contiguous() else t.contiguous()
+
+
+def conv_silu(xz: Tensor, E: int, weight: Tensor, bias: Tensor, reverse_from: int) -> Tensor:
+    """SiLU(depthwise causal conv) of x = xz[..., :E] for (G, B, L, 2E) in_proj output -> (G, B, L, E).
+
+    weight (G*E, 1, K), bias (G*E,); groups >= reverse_from are convolved as time-reversed sequences.
+    The output has xz's dtype when that is float32 or bfloat16 (else float32).
+    """
+    G, B, L, W = xz.shape
+    dtype = xz.dtype if xz.dtype in _IO_DTYPES else torch.float32
+    xz = _io(xz, dtype)
+    w = _io(weight.reshape(G * E, -1), torch.float32)
+    out = torch.empty(G, B, L, E, dtype=dtype)
+    load().mamba_conv_silu(_ptr(xz), W, _ptr(w), _ptr(_io(bias, torch.float32)), _ptr(out), G, B, L, E, w.shape[1],
+                           reverse_from, int(dtype == torch.bfloat16))
+    return out
+
+
+def scan_fused(x: Tensor, dbc: Tensor, R: int, dt_weight: Tensor, dt_bias: Tensor, A: Tensor, D: Tensor, xz: Tensor,
+               reverse_from: int, side_by_side: bool = False) -> Tensor:
+    """(scan(x, delta, A, B, C) + D x) * SiLU(z), delta = softplus(dt_proj(dt_in)), for a whole (G, B, L, E)
+    Mamba mixer between its x_proj and out_proj, no grad.
+
+    x: (G, B, L, E); dbc: (G, B, L, R + 2N) x_proj output (dt_in, B, C); dt_weight (G, R, E) and
+    dt_bias (G, 1, E): dt_proj; A: (G, E, N); D: (G, E); xz: (G, B, L, 2E) in_proj output holding z
+    in its second half. Returns (G, B, L, E), or with ``side_by_side`` (B, L, G*E) (each row holds every
+    direction's channels, so one matmul applies all the out_proj maps and sums them). Activations are
+    read and y written in x's dtype (float32 or bfloat16); arithmetic is float32.
+    """
+    G, B, L, E = x.shape
+    N = A.shape[-1]
+    dtype = x.dtype if x.dtype in _IO_DTYPES else torch.float32
+    x, dbc, xz = (_io(t, dtype) for t in (x, dbc, xz))
+    A, D, W, bias = (_io(t, torch.float32) for t in (A, D, dt_weight, dt_bias))
+    if side_by_side:
+        y = torch.empty(B, L, G * E, dtype=dtype)
+        strides = (E, L * G * E, G * E)
+    else:
+        y = torch.empty(G, B, L, E, dtype=dtype)
+        strides = (B * L * E, L * E, E)
+    zv = xz[..., E:]
+    load().mamba_scan_fused(_ptr(x), _ptr(dbc), dbc.shape[-1], R, _ptr(W), _ptr(bias), _ptr(A), _ptr(D), _ptr(zv),
+                            xz.shape[-1], _ptr(y), *strides, G, B, L, E, N, reverse_from,
+                            int(dtype == torch.bfloat16))
+    return y
+
+
+def module_pre(h: Tensor, r: Tensor | None, e: Tensor, weight: Tensor, eps: float,
+               out_dtype: torch.dtype = torch.float32) -> tuple[Tensor, Tensor]:
+    """MambaModule's pre-norm in one pass: (x, r_out) with rg_g = (h + r) + e_g, x_g = RMSNorm_g(rg_g),
+    r_out = sum_g rg_g; h (B, L, d) float32 or bfloat16, r (B, L, d) or None, e (G, B, d), weight (G, d).
+
+    x is (G, B, L, d) in out_dtype (float32 or bfloat16), r_out (B, L, d) float32. Any strides work;
+    token-major (channel stride 1) and channel-major (the spatial modules' transposed views) are fast.
+    """
+    B, L, d = h.shape
+    G = weight.shape[0]
+    h = h if h.dtype in _IO_DTYPES else h.float()
+    r = r if r is None or r.dtype == torch.float32 else r.float()
+    rs = r.stride() if r is not None else (0, 0, 1)
+    x = torch.empty(G, B, L, d, dtype=out_dtype if out_dtype in _IO_DTYPES else torch.float32)
+    r_out = torch.empty(B, L, d)
+    e, w = _io(e, torch.float32), _io(weight, torch.float32)
+    load().mamba_module_pre(_ptr(h), *h.stride(), None if r is None else _ptr(r), *rs, _ptr(e), _ptr(w), float(eps),
+                            _ptr(x), _ptr(r_out), G, B, L, d, int(x.dtype == torch.bfloat16),
+                            int(h.dtype == torch.bfloat16))
+    return x, r_out
+
+
+def fused_usable(x: Tensor, N: int) -> bool:
+    """The fused inference kernels can run: CPU float32/bfloat16 tensors, state size supported, kernel built."""
+    return x.device.type == "cpu" and x.dtype in _IO_DTYPES and N <= MAX_STATE and available()
