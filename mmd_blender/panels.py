@@ -10,12 +10,17 @@ from .properties import LEGEND_STEPS
 PANEL_METRICS = ("mpjre", "mpjpe", "mpjve", "hand_pe", "upper_pe", "lower_pe", "root_pe", "jitter")
 
 
-class MMD_PT_main(bpy.types.Panel):
-    bl_label = "MMD"
-    bl_idname = "MMD_PT_main"
+class _Sidebar:
+    """Where the add-on's panels live: the 3D viewport's sidebar, tab "MMD"."""
+
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
     bl_category = "MMD"
+
+
+class MMD_PT_main(_Sidebar, bpy.types.Panel):
+    bl_label = "MMD"
+    bl_idname = "MMD_PT_main"
 
     def draw(self, context: bpy.types.Context) -> None:
         layout = self.layout
@@ -63,13 +68,10 @@ def metric_rows(metrics: dict) -> list[tuple[str, str]]:
     return rows
 
 
-class MMD_PT_heatmap(bpy.types.Panel):
+class MMD_PT_heatmap(_Sidebar, bpy.types.Panel):
     bl_label = "Ground Truth & Heatmap"
     bl_idname = "MMD_PT_heatmap"
     bl_parent_id = "MMD_PT_main"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "MMD"
 
     def draw(self, context: bpy.types.Context) -> None:
         layout = self.layout
