@@ -715,10 +715,14 @@ def main(argv: list[str] | None = None) -> int:
     section_s: dict[str, float] = results.setdefault("section_seconds", {})
     clock = {"name": "", "t": time.perf_counter()}
 
+    out = args.json or (ROOT / "out" / "bench.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+
     def lap(name: str) -> None:
-        """Close the running section's timer and start ``name``'s."""
+        """Close the running section's timer (saving what there is so far) and start ``name``'s."""
         if clock["name"]:
             section_s[clock["name"]] = section_s.get(clock["name"], 0.0) + time.perf_counter() - clock["t"]
+            out.write_text(json.dumps(results, indent=1) + "\n")  # an interrupted run keeps its finished sections
         clock.update(name=name, t=time.perf_counter())
 
     print(f"machine: {results['machine']['cpu']} | {results['machine']['usable_cores']} cores | torch "
@@ -744,6 +748,10 @@ def main(argv: list[str] | None = None) -> int:
 
     lap("model")
     flops: dict[str, dict[str, float]] = {}
+    dtypes = (("fp32", torch.float32), ("bf16", torch.bfloat16))
+    # the matmul limit is measured before and after the model runs and the better of the two kept, so a
+    # burst of load from elsewhere during one of them does not make the fractions exceed 1
+    peaks_before = {d: bench_matmul(mm_n, dt, device, repeats) for d, dt in dtypes} if "peak" in sections else {}
     if "peak" in sections or "model" in sections:
         for name, cfg in ((main_name, main_cfg), (second[0], second[1])):
             flops[name] = count_flops(cfg)
@@ -786,8 +794,10 @@ def main(argv: list[str] | None = None) -> int:
                                         ("poses_per_s", "poses/s", ".0f")]), flush=True)
     lap("peak")
     if "peak" in sections:
-        peaks = {d: bench_matmul(mm_n, dt, device, repeats)
-                 for d, dt in (("fp32", torch.float32), ("bf16", torch.bfloat16))}
+        peaks = {}
+        for d, dt in dtypes:
+            after = bench_matmul(mm_n, dt, device, repeats)
+            peaks[d] = max(after, peaks_before[d], key=lambda p: p["gflops"])
         frac_rows = []
         for run in model_runs:
             if run.config not in flops:
@@ -863,8 +873,6 @@ def main(argv: list[str] | None = None) -> int:
     results["load"]["end"] = load_info()
     print(f"\nload at end: {results['load']['end']['loadavg']}; section seconds: "
           + ", ".join(f"{k} {v:.1f}" for k, v in section_s.items()))
-    out = args.json or (ROOT / "out" / "bench.json")
-    out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=1) + "\n")
     plot = args.plot or out.with_suffix(".png")
     if results["throughput"]:
