@@ -43,7 +43,12 @@ SPLITS_DIR = Path(__file__).resolve().parent.parent / "splits"
 SPLIT_NAMES = ("train", "val", "test")
 SPLIT_FRACTIONS = (0.8, 0.1, 0.1)
 SPLIT_SALT = "bandai-namco-2/v1"
-_NAME = re.compile(r"^dataset-2_(?P<content>[a-z]+(?:-[a-z]+)*)_(?P<style>[a-z]+)_(?P<number>\d+)$")
+# dataset name -> (split file prefix, split salt). Bandai-2 keeps its original files and salt so its test
+# numbers stay comparable; Bandai-1 has its own stratified split.
+DATASETS = {"bandai2": ("bandai", SPLIT_SALT), "bandai1": ("bandai1", "bandai-namco-1/v1")}
+DEFAULT_DATASETS = ("bandai2", "bandai1")
+_NAME = re.compile(r"^dataset-(?P<dataset>[12])_(?P<content>[a-z]+(?:-[a-z]+)*)_(?P<style>[a-z]+(?:-[a-z]+)*)"
+                   r"_(?P<number>\d+)$")
 CACHE_VERSION = 1
 
 
@@ -54,8 +59,16 @@ def parse_take_name(stem: str) -> tuple[str, str, int]:
     """'dataset-2_walk-turn-left_normal_001' -> ('walk-turn-left', 'normal', 1)."""
     m = _NAME.match(stem)
     if not m:
-        raise ValueError(f"{stem}: take name is not dataset-2_<content>_<style>_<nnn>")
+        raise ValueError(f"{stem}: take name is not dataset-<1|2>_<content>_<style>_<nnn>")
     return m["content"], m["style"], int(m["number"])
+
+
+def dataset_of(stem: str) -> str:
+    """'dataset-1_bow_angry_001' -> 'bandai1'; names of neither dataset raise ValueError."""
+    m = _NAME.match(stem)
+    if not m:
+        raise ValueError(f"{stem}: take name is not dataset-<1|2>_<content>_<style>_<nnn>")
+    return f"bandai{m['dataset']}"
 
 
 def make_splits(stems: Sequence[str], fractions: tuple[float, float, float] = SPLIT_FRACTIONS,
@@ -77,32 +90,46 @@ def make_splits(stems: Sequence[str], fractions: tuple[float, float, float] = SP
     return {k: sorted(v) for k, v in out.items()}
 
 
-def split_path(split: str, splits_dir: str | Path | None = None) -> Path:
-    """<splits_dir or splits/>/bandai_<split>.txt."""
-    return Path(splits_dir or SPLITS_DIR) / f"bandai_{split}.txt"
+def _dataset(name: str) -> tuple[str, str]:
+    if name not in DATASETS:
+        raise ValueError(f"unknown dataset {name!r}; known: {', '.join(DATASETS)}")
+    return DATASETS[name]
 
 
-def write_splits(splits: dict[str, list[str]], splits_dir: str | Path | None = None) -> list[Path]:
-    """Write one stem per line to <splits_dir>/bandai_<split>.txt."""
+def split_path(split: str, splits_dir: str | Path | None = None, dataset: str = "bandai2") -> Path:
+    """<splits_dir or splits/>/<prefix>_<split>.txt (prefix 'bandai' for Bandai-2, 'bandai1' for Bandai-1)."""
+    return Path(splits_dir or SPLITS_DIR) / f"{_dataset(dataset)[0]}_{split}.txt"
+
+
+def write_splits(splits: dict[str, list[str]], splits_dir: str | Path | None = None,
+                 dataset: str = "bandai2") -> list[Path]:
+    """Write one stem per line to <splits_dir>/<prefix>_<split>.txt."""
     paths = []
     for name, stems in splits.items():
-        p = split_path(name, splits_dir)
+        p = split_path(name, splits_dir, dataset)
         p.parent.mkdir(parents=True, exist_ok=True)
         p.write_text("".join(f"{s}\n" for s in stems))
         paths.append(p)
     return paths
 
 
-def read_split(split: str | Path | Sequence[str], splits_dir: str | Path | None = None) -> list[str]:
-    """Stems of a split: 'train' / 'val' / 'test', a split file path, or a list of stems."""
+def read_split(split: str | Path | Sequence[str], splits_dir: str | Path | None = None,
+               dataset: str = "bandai2") -> list[str]:
+    """Stems of a split: 'train' / 'val' / 'test' (of `dataset`), a split file path, or a list of stems."""
     if isinstance(split, (list, tuple)):
         return list(split)
     p = Path(split)
     if not p.is_file():
-        p = split_path(str(split), splits_dir)
+        p = split_path(str(split), splits_dir, dataset)
     if not p.is_file():
         raise FileNotFoundError(f"{p}: split file not found (run python -m model.dataset --write-splits)")
     return [ln.strip() for ln in p.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+
+
+def read_splits(split: str, datasets: Sequence[str] = DEFAULT_DATASETS,
+                splits_dir: str | Path | None = None) -> list[str]:
+    """The union of one split ('train' / 'val' / 'test') over several datasets, in dataset order."""
+    return [s for d in datasets for s in read_split(split, splits_dir, d)]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -302,7 +329,9 @@ class WindowSampler:
 def main(argv: list[str] | None = None) -> int:
     """CLI: write the splits if needed, then build the cache."""
     ap = argparse.ArgumentParser(prog="python -m model.dataset", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--src", type=Path, default=Path("~/.cache/mmd-data/Bandai-Namco-Research-Motiondataset-2"))
+    ap.add_argument("--src", type=Path, nargs="+", default=[Path("~/.cache/mmd-data/Bandai-Namco-Research-Motiondataset-2"),
+                                                       Path("~/.cache/mmd-data/Bandai-Namco-Research-Motiondataset-1")],
+                    help="dataset roots (or folders of BVH files); default: Bandai-2 and Bandai-1")
     ap.add_argument("--cache", type=Path, default=Path("~/.cache/mmd-data/cache"))
     ap.add_argument("--fps", type=float, default=60.0)
     ap.add_argument("--force", action="store_true", help="re-convert takes already in the cache")
@@ -311,14 +340,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    src = args.src.expanduser()
-    if args.write_splits or args.splits_only or not split_path("train").is_file():
-        stems = [f.stem for f in _source_files(src)]
-        paths = write_splits(make_splits(stems))
-        print("wrote " + ", ".join(f"{p} ({len(read_split(p))})" for p in paths))
-        if args.splits_only:
-            return 0
-    index = build_cache(src, args.cache, fps=args.fps, force=args.force, progress=not args.no_progress)
+    srcs = [s.expanduser() for s in args.src]
+    files = [f for s in srcs for f in _source_files(s)]
+    by_dataset: dict[str, list[str]] = {}
+    for f in files:
+        try:
+            by_dataset.setdefault(dataset_of(f.stem), []).append(f.stem)
+        except ValueError:
+            pass
+    for name, stems in by_dataset.items():
+        if args.write_splits or args.splits_only or not split_path("train", dataset=name).is_file():
+            salt = _dataset(name)[1]
+            paths = write_splits(make_splits(stems, salt=salt), dataset=name)
+            print("wrote " + ", ".join(f"{p} ({len(read_split(p))})" for p in paths))
+    if args.splits_only:
+        return 0
+    index = build_cache(files, args.cache, fps=args.fps, force=args.force, progress=not args.no_progress)
     print(f"{len(index['takes'])} takes, {index['frames']} frames at {args.fps:g} fps in {index['seconds']} s "
           f"-> {args.cache.expanduser()}; {len(index['failed'])} failed")
     for stem, msg in index["failed"].items():

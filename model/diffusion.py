@@ -1,6 +1,9 @@
 """Gaussian diffusion over normalised 6D poses: cosine schedule, x0-prediction, respaced sampling.
 
-Training draws t uniformly from the 1000-step schedule and regresses x0 (MSE). Sampling uses K of
+Training regresses x0 (MSE) at timesteps drawn either uniformly from the 1000-step schedule (the
+authors' recipe) or from the few timesteps the K-step sampler visits (``timesteps="sampler"``, optionally
+spread by +-``spread`` around each): at a CPU budget the second converges ~2x faster per step, because
+every update is spent on the inputs the model will actually see at inference. Sampling uses K of
 those steps (K = 5 gives timesteps 800, 600, 400, 200, 0) as ancestral DDPM on the respaced schedule,
 or deterministic DDIM (eta = 0). Randomness comes only from the generators passed in, so a run is
 reproducible from its seed.
@@ -42,13 +45,31 @@ class Diffusion:
         ab = self.alphas_cumprod.to(x0.device)[t].to(x0.dtype).view(-1, *([1] * (x0.dim() - 1)))
         return ab.sqrt() * x0 + (1 - ab).sqrt() * noise
 
-    def training_loss(self, model: Denoiser, x0: Tensor, sparse: Tensor, generator: torch.Generator | None = None) -> Tensor:
-        """MSE between the model's x0 prediction and x0, at uniformly drawn timesteps."""
+    def training_timesteps(self, b: int, mode: str = "uniform", sampler_steps: int = 5, spread: int = 0,
+                           generator: torch.Generator | None = None) -> Tensor:
+        """(b,) long timesteps: uniform in 0..T-1, or one of the K-step sampler's timesteps +- spread."""
+        if mode == "uniform":
+            return torch.randint(0, self.num_steps, (b,), generator=generator)
+        if mode != "sampler":
+            raise ValueError(f"timestep mode must be 'uniform' or 'sampler', got {mode!r}")
+        ts = torch.tensor(respaced_timesteps(sampler_steps, self.num_steps))
+        t = ts[torch.randint(0, len(ts), (b,), generator=generator)]
+        if spread:
+            t = t + torch.randint(-spread, spread + 1, (b,), generator=generator)
+        return t.clamp(0, self.num_steps - 1)
+
+    def training_loss(self, model: Denoiser, x0: Tensor, sparse: Tensor, generator: torch.Generator | None = None,
+                      *, timesteps: str = "uniform", sampler_steps: int = 5, spread: int = 0,
+                      aux: Callable[[Tensor, Tensor], Tensor] | None = None) -> Tensor:
+        """MSE between the model's x0 prediction and x0 (+ ``aux(pred, x0)``, e.g. FK position terms)."""
         b = x0.shape[0]
-        t = torch.randint(0, self.num_steps, (b,), generator=generator, device="cpu").to(x0.device)
+        t = self.training_timesteps(b, timesteps, sampler_steps, spread, generator).to(x0.device)
         noise = torch.randn(x0.shape, generator=generator, device="cpu", dtype=x0.dtype).to(x0.device)
         pred = model(self.q_sample(x0, t, noise), t, sparse)
-        return torch.mean((pred - x0) ** 2)
+        loss = torch.mean((pred.float() - x0) ** 2)
+        if aux is not None:
+            loss = loss + aux(pred.float(), x0)
+        return loss
 
     # ------------------------------------------------------------------ sampling
     @torch.no_grad()

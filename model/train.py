@@ -116,24 +116,105 @@ def validation_loss(model, diffusion: Diffusion, batches: list[tuple[Tensor, Ten
     return tot / max(1, len(batches))
 
 
+@torch.no_grad()
+def window_metrics(model, diffusion: Diffusion, batches: list[tuple[Tensor, Tensor]], mean, std, device,
+                   steps: int = 5, fps: float = 60.0) -> dict[str, float]:
+    """MPJPE (cm), MPJRE (deg) and jitter of the K-step sampler on fixed windows, fixed noise.
+
+    Root translation from the tracked head as at inference, for prediction and ground truth alike
+    (the ground truth's head is exactly its FK head, so its root comes back unchanged).
+    """
+    from . import features, metrics, skeleton
+    model.eval()
+    rest = skeleton.rest_joints("male")
+    g = torch.Generator().manual_seed(4321)
+    err, rot, jit, n = 0.0, 0.0, 0.0, 0
+    for sparse, pose in batches:
+        x0 = diffusion.sample(model, sparse.to(device), features.POSE_DIM, steps=steps, generator=g)
+        pred = (x0.float() * std.to(device) + mean.to(device)).cpu()
+        head = features.head_position(sparse)
+        for p6, g6, h in zip(pred, pose, head):
+            pr, gr = features.pose_from_6d(p6), features.pose_from_6d(g6)
+            pp = skeleton.forward_kinematics(pr, features.root_from_head(pr, h, rest), rest)[0]
+            gp = skeleton.forward_kinematics(gr, features.root_from_head(gr, h, rest), rest)[0]
+            err += metrics.position_error(pp, gp)
+            rot += metrics.rotation_error(pr, gr)
+            jit += metrics.jitter(pp, fps)
+            n += 1
+    model.train()
+    return {"mpjpe": err / n, "mpjre": rot / n, "jitter": jit / n}
+
+
+def learning_rate(progress: float, step: int, peak: float, warmup: int, schedule: str, floor: float = 0.02) -> float:
+    """Linear warm-up over `warmup` steps, then constant or cosine decay to floor*peak at progress 1."""
+    w = min(1.0, (step + 1) / warmup) if warmup > 0 else 1.0
+    if schedule == "constant":
+        return peak * w
+    if schedule != "cosine":
+        raise ValueError(f"schedule must be 'constant' or 'cosine', got {schedule!r}")
+    p = min(1.0, max(0.0, progress))
+    return peak * w * (floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * p)))
+
+
+def fk_loss(mean: Tensor, std: Tensor, w_pos: float, w_vel: float):
+    """Auxiliary loss on FK joint positions (root-relative, metres, L1) and their per-frame velocities.
+
+    Acts on the un-normalised x0 prediction, as AvatarPoser/AGRoL-style position losses do.
+    """
+    from . import features, skeleton
+    rest = skeleton.rest_joints("male").to(mean.device)
+
+    def positions(x: Tensor) -> Tensor:
+        local = features.pose_from_6d(x * std + mean)
+        return skeleton.forward_kinematics(local, None, rest)[0]
+
+    def aux(pred: Tensor, x0: Tensor) -> Tensor:
+        pp, gp = positions(pred), positions(x0)
+        loss = w_pos * (pp - gp).abs().mean()
+        if w_vel:
+            loss = loss + w_vel * ((pp[:, 1:] - pp[:, :-1]) - (gp[:, 1:] - gp[:, :-1])).abs().mean() * 60.0
+        return loss
+
+    return aux
+
+
+def data_note(datasets) -> str:
+    names = {"bandai2": "Bandai Namco Research Motion Dataset 2 (splits/bandai_train.txt)",
+             "bandai1": "Bandai Namco Research Motion Dataset 1 (splits/bandai1_train.txt)"}
+    return " + ".join(names.get(d, d) for d in datasets) + ", train splits, retargeted to SMPL, 60 fps"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default="mmd", help="a name from model.network.CONFIGS")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides, JSON values")
     ap.add_argument("--data", default=None, help="dataset cache folder (python -m model.dataset)")
+    ap.add_argument("--datasets", default="bandai2,bandai1", help="comma-separated: bandai2, bandai1 or both")
     ap.add_argument("--out", required=True, help="run folder")
+    ap.add_argument("--init", default=None, metavar="WEIGHTS",
+                    help="start from a weights file (its config, normalisation and step count) when --out has no checkpoint")
     ap.add_argument("--batch", type=int, default=32)
-    ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--lr", type=float, default=1e-3, help="peak learning rate")
+    ap.add_argument("--warmup", type=int, default=200, help="linear warm-up steps")
+    ap.add_argument("--schedule", choices=("cosine", "constant"), default="cosine",
+                    help="cosine: decay to 2%% of the peak at the end of --minutes (or --steps)")
+    ap.add_argument("--timesteps", choices=("sampler", "uniform"), default="sampler",
+                    help="sampler: train at the K-step sampler's timesteps (800, 600, 400, 200, 0); uniform: 0..999")
+    ap.add_argument("--t-spread", type=int, default=0, help="with --timesteps sampler, draw t within +-this")
+    ap.add_argument("--fk-pos", type=float, default=0.0, help="weight of the FK joint-position L1 loss (m)")
+    ap.add_argument("--fk-vel", type=float, default=0.0, help="weight of the FK joint-velocity L1 loss (m/s)")
     ap.add_argument("--weight-decay", type=float, default=1e-4)
     ap.add_argument("--ema", type=float, default=0.999)
     ap.add_argument("--steps", type=int, default=200000, help="stop after this many optimiser steps")
-    ap.add_argument("--minutes", type=float, default=None, help="stop after this much wall-clock time")
+    ap.add_argument("--minutes", type=float, default=None, help="stop after this much wall-clock time (this process)")
     ap.add_argument("--val-every", type=int, default=250)
+    ap.add_argument("--val-minutes", type=float, default=5.0, help="validation MPJPE every this many minutes")
+    ap.add_argument("--val-windows", type=int, default=128)
     ap.add_argument("--ckpt-every", type=int, default=250)
     ap.add_argument("--device", default="auto")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=None)
-    ap.add_argument("--export", metavar="WEIGHTS", help="only export the EMA weights of --out's checkpoint to WEIGHTS")
+    ap.add_argument("--export", metavar="WEIGHTS", help="only export the best weights of --out's checkpoint to WEIGHTS")
     args = ap.parse_args(argv)
     if args.export:
         print(f"exported {export_checkpoint(args.out, args.export)}")
@@ -141,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
 
     if not args.data:
         ap.error("--data is required for training")
-    from .dataset import WindowSampler
+    from .dataset import WindowSampler, read_splits
     from .inference import resolve_device
 
     if args.threads:
@@ -151,43 +232,83 @@ def main(argv: list[str] | None = None) -> int:
     for kv in args.set:
         k, _, v = kv.partition("=")
         overrides[k] = json.loads(v)
-    cfg = named_config(args.config, **overrides)
+    datasets = [d.strip() for d in args.datasets.split(",") if d.strip()]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out / "checkpoint.safetensors"
+    init = None
+    if args.init and not ckpt_path.exists():
+        from .weights import load_weights
+        init = load_weights(args.init)
+        cfg = init.config
+    else:
+        cfg = named_config(args.config, **overrides)
     (out / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "args": vars(args)}, indent=2))
 
     torch.manual_seed(args.seed)
-    sampler = WindowSampler(args.data, "train", window=cfg.window, batch=args.batch, seed=args.seed, augment=True)
-    val_sampler = WindowSampler(args.data, "val", window=cfg.window, batch=args.batch, seed=99, augment=False)
+    sampler = WindowSampler(args.data, read_splits("train", datasets), window=cfg.window, batch=args.batch,
+                            seed=args.seed, augment=True)
+    val_sampler = WindowSampler(args.data, read_splits("val", datasets), window=cfg.window, batch=args.batch,
+                                seed=99, augment=False)
     val_batches = [val_sampler.sample() for _ in range(8)]
+    metric_batches = metric_windows(args.data, read_splits("val", datasets), cfg.window, args.val_windows)
 
     model = build_denoiser(cfg).to(device)
-    print(f"{args.config}: {count_parameters(model) / 1e6:.2f} M parameters on {device}")
+    print(f"{cfg.arch} ({args.config}): {count_parameters(model) / 1e6:.2f} M parameters on {device}; "
+          f"{sampler.num_frames} training frames from {', '.join(datasets)}")
     opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
-    ema = EMA(model, args.ema)
     diffusion = Diffusion()
-    ckpt_path = out / "checkpoint.safetensors"
     history: list = []
+    elapsed0 = 0.0
     if ckpt_path.exists():
+        ema = EMA(model, args.ema)
         step, mean, std, history = load_checkpoint(ckpt_path, model, ema, opt)
-        print(f"resumed from {ckpt_path} at step {step}")
+        elapsed0 = max([h.get("time", 0.0) for h in history] or [0.0])
+        print(f"resumed from {ckpt_path} at step {step} ({elapsed0 / 60:.1f} min trained)")
+    elif init is not None:
+        model.load_state_dict(init.model.state_dict())
+        mean, std = init.mean.cpu(), init.std.cpu()
+        step = int(init.meta.get("steps", 0))
+        elapsed0 = float(init.meta.get("train_minutes", 0.0)) * 60
+        ema = EMA(model, args.ema)
+        print(f"initialised from {args.init} (step {step}); optimiser restarts")
     else:
+        ema = EMA(model, args.ema)
         step = 0
         mean, std = estimate_normalisation(sampler)
     mean_d, std_d = mean.to(device), std.to(device)
+    aux = fk_loss(mean_d, std_d, args.fk_pos, args.fk_vel) if (args.fk_pos or args.fk_vel) else None
     g = torch.Generator().manual_seed(args.seed + step)
+    start_step = step
 
     t0 = time.time()
+    last_val = last_ckpt = t0
+
+    def progress() -> float:
+        if args.minutes:
+            return (time.time() - t0) / (args.minutes * 60)
+        return (step - start_step) / max(1, args.steps - start_step)
+
+    def validate() -> None:
+        m = window_metrics(model, diffusion, metric_batches, mean, std, device)
+        history.append({"step": step, "time": elapsed0 + time.time() - t0, "val_mpjpe": m["mpjpe"],
+                        "val_mpjre": m["mpjre"], "val_jitter": m["jitter"], "lr": opt.param_groups[0]["lr"]})
+        tqdm.write(f"step {step} ({(elapsed0 + time.time() - t0) / 60:.1f} min): val MPJPE {m['mpjpe']:.2f} cm, "
+                   f"MPJRE {m['mpjre']:.2f} deg, jitter {m['jitter']:.1f}")
+
     running = None
-    bar = tqdm(total=args.steps, initial=step, desc="train", unit="step", dynamic_ncols=True)
+    bar = tqdm(total=args.steps, initial=step, desc="train", unit="step", dynamic_ncols=True, mininterval=10)
     try:
         while step < args.steps:
             if args.minutes is not None and time.time() - t0 > args.minutes * 60:
                 print(f"time budget of {args.minutes} min reached")
                 break
+            for group in opt.param_groups:
+                group["lr"] = learning_rate(progress(), step - start_step, args.lr, args.warmup, args.schedule)
             sparse, pose = sampler.sample()
             x0 = ((pose.to(device) - mean_d) / std_d)
-            loss = diffusion.training_loss(model, x0, sparse.to(device), generator=g)
+            loss = diffusion.training_loss(model, x0, sparse.to(device), generator=g, timesteps=args.timesteps,
+                                           sampler_steps=cfg.steps, spread=args.t_spread, aux=aux)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -199,52 +320,53 @@ def main(argv: list[str] | None = None) -> int:
                 raise RuntimeError(f"loss became {lv} at step {step}")
             running = lv if running is None else 0.98 * running + 0.02 * lv
             bar.update(1)
-            bar.set_postfix(loss=f"{running:.4f}")
+            bar.set_postfix(loss=f"{running:.4f}", refresh=False)
+            now = time.time()
             if step % 50 == 0:
-                history.append({"step": step, "loss": running, "time": time.time() - t0})
+                history.append({"step": step, "loss": running, "time": elapsed0 + now - t0})
             if step % args.val_every == 0:
                 history.append({"step": step, "val": validation_loss(model, diffusion, val_batches, mean, std, device)})
-                tqdm.write(f"step {step}: train {running:.4f} val {history[-1]['val']:.4f}")
-            if step % args.ckpt_every == 0:
+            if now - last_val > args.val_minutes * 60:
+                validate()
+                last_val = time.time()
+            if step % args.ckpt_every == 0 or time.time() - last_ckpt > 300:
                 save_checkpoint(ckpt_path, model, ema, opt, step, mean, std, cfg, history)
                 plot_history(history, out / "loss.png")
+                last_ckpt = time.time()
     finally:
         bar.close()
+    validate()
     save_checkpoint(ckpt_path, model, ema, opt, step, mean, std, cfg, history)
     plot_history(history, out / "loss.png")
-    final, choice = pick_final_weights(model, ema, diffusion, val_batches, mean, std, device)
-    meta = {
-        "data": "Bandai Namco Research Motion Dataset 2 (train split, splits/bandai_train.txt), retargeted to SMPL, 60 fps",
-        "licence": "CC BY-NC 4.0 (non-commercial)",
-        "licence_note": LICENCE_NOTE,
-        "steps": step, "batch": args.batch, "lr": args.lr, "weight_decay": args.weight_decay, "ema": args.ema,
-        "train_minutes": round((time.time() - t0) / 60, 1), "device": device, "config_name": args.config,
-        **choice,
-    }
+    final, choice = pick_final_weights(model, ema, diffusion, metric_batches, mean, std, device)
+    minutes = round(max(h.get("time", 0.0) for h in history) / 60, 1)
+    meta = {**run_meta(vars(args), datasets, step, minutes, choice), "device": device}
     path = save_weights(out / "final.safetensors", final, cfg, mean, std, meta)
     print(f"exported {path}")
     return 0
 
 
-def pick_final_weights(model, ema: EMA, diffusion: Diffusion, val_batches, mean, std, device) -> tuple[torch.nn.Module, dict]:
-    """The raw or the EMA weights, whichever has the lower validation loss.
+def pick_final_weights(model, ema: EMA, diffusion: Diffusion, metric_batches, mean, std, device) -> tuple[torch.nn.Module, dict]:
+    """The raw or the EMA weights, whichever has the lower validation MPJPE (5-step sampler).
 
-    EMA helps long runs; in a short CPU run (a few thousand steps) a 0.999 EMA still averages in
-    early, worse weights (measured: validation 0.145 EMA vs 0.104 raw after 2,478 steps).
+    EMA helps long runs; in a short CPU run a 0.999 EMA still averages in early, worse weights
+    (measured: validation loss 0.145 EMA vs 0.104 raw after 2,478 steps).
     """
-    raw = validation_loss(model, diffusion, val_batches, mean, std, device)
+    raw = window_metrics(model, diffusion, metric_batches, mean, std, device)["mpjpe"]
     final = build_denoiser(model.cfg)
     final.load_state_dict(ema.shadow)
     final.to(device)
-    smooth = validation_loss(final, diffusion, val_batches, mean, std, device)
+    smooth = window_metrics(final, diffusion, metric_batches, mean, std, device)["mpjpe"]
     if raw < smooth:
         final.load_state_dict(model.state_dict())
-    choice = {"weights": "raw" if raw < smooth else "ema", "val_loss_raw": round(raw, 5), "val_loss_ema": round(smooth, 5)}
+    choice = {"weights": "raw" if raw < smooth else "ema", "val_mpjpe_raw": round(raw, 3),
+              "val_mpjpe_ema": round(smooth, 3)}
     return final.cpu(), choice
 
 
-def export_checkpoint(run_dir: str | Path, target: str | Path, data_note: str | None = None) -> Path:
-    """Export a run's latest checkpoint (e.g. while it is still training): raw or EMA weights, by validation loss."""
+def export_checkpoint(run_dir: str | Path, target: str | Path) -> Path:
+    """Export a run's latest checkpoint (e.g. while it is still training): raw or EMA, by validation MPJPE."""
+    from .dataset import read_splits
     run_dir = Path(run_dir)
     info = json.loads((run_dir / "config.json").read_text())
     cfg = ModelConfig.from_dict(info["config"])
@@ -252,19 +374,29 @@ def export_checkpoint(run_dir: str | Path, target: str | Path, data_note: str | 
     ema = EMA(model, 0.0)
     opt = torch.optim.AdamW(model.parameters())
     step, mean, std, history = load_checkpoint(run_dir / "checkpoint.safetensors", model, ema, opt)
+    args = dict(info.get("args", {}))
+    datasets = [d for d in args.get("datasets", "bandai2").split(",") if d]
+    batches = metric_windows(args["data"], read_splits("val", datasets), cfg.window, args.get("val_windows", 128))
+    model, choice = pick_final_weights(model, ema, Diffusion(), batches, mean, std, "cpu")
+    minutes = round(max([h.get("time", 0.0) for h in history] or [0.0]) / 60, 1)
+    return save_weights(target, model, cfg, mean, std, run_meta(args, datasets, step, minutes, choice))
+
+
+def metric_windows(data, stems, window: int, n: int) -> list[tuple[Tensor, Tensor]]:
+    """The fixed validation windows of validation MPJPE (seed 7, batches of 32)."""
     from .dataset import WindowSampler
-    args = info.get("args", {})
-    val = WindowSampler(args["data"], "val", window=cfg.window, batch=args.get("batch", 32), seed=99, augment=False)
-    model, choice = pick_final_weights(model, ema, Diffusion(), [val.sample() for _ in range(8)], mean, std, "cpu")
-    meta = {
-        "data": data_note or "Bandai Namco Research Motion Dataset 2 (train split, splits/bandai_train.txt), "
-                             "retargeted to SMPL, 60 fps",
-        "licence": "CC BY-NC 4.0 (non-commercial)", "licence_note": LICENCE_NOTE, "steps": step,
-        "batch": args.get("batch"), "lr": args.get("lr"), "weight_decay": args.get("weight_decay"),
-        "ema": args.get("ema"), "config_name": args.get("config"),
-        "train_minutes": round(history[-1].get("time", 0) / 60, 1) if history else None, **choice,
-    }
-    return save_weights(target, model, cfg, mean, std, meta)
+    mval = WindowSampler(data, stems, window=window, batch=32, seed=7, augment=False)
+    return [mval.sample() for _ in range(max(1, n // 32))]
+
+
+def run_meta(args: dict, datasets, step: int, minutes: float, choice: dict) -> dict:
+    """Provenance stored in exported weights: data, licence, recipe, steps, CPU-hours."""
+    threads = args.get("threads") or torch.get_num_threads()
+    keys = ("batch", "lr", "schedule", "warmup", "timesteps", "t_spread", "fk_pos", "fk_vel", "weight_decay",
+            "ema", "config", "init")
+    return {"data": data_note(datasets), "licence": "CC BY-NC 4.0 (non-commercial)", "licence_note": LICENCE_NOTE,
+            "steps": step, "train_minutes": minutes, "cpu_hours": round(minutes / 60 * threads, 2),
+            "threads": threads, **{k: args.get(k) for k in keys}, **choice}
 
 
 if __name__ == "__main__":
