@@ -7,10 +7,10 @@ skipped; a summary table closes the run; the exit status is non-zero if any file
 
 With ``--gt GT`` (an AMASS .npz or full-body BVH) the ground truth joins the scene as a ghost armature
 and the reconstruction is scored against it: the .blend carries both armatures and the error heatmap,
-and STEM_metrics.json (the keys of ``python -m model.evaluate --json``), STEM_errors.csv (per frame,
+and STEM_metrics.json (the keys of ``python -m model.eval --json``), STEM_errors.csv (per frame,
 per joint) and STEM_heatmap.png (the worst frame, Workbench) are written. When the input is the
 ground-truth file itself, the tracking is synthesised from it (benchmark mode), exactly as
-``python -m model.evaluate`` does, so both report the same metrics for the same seed and device.
+``python -m model.eval`` does, so both report the same metrics for the same seed and device.
 """
 from __future__ import annotations
 
@@ -205,7 +205,7 @@ def convert_one(path: Path, out_dir: Path, stem: str, rec, *, exports: list[str]
             _export_bvh(target, pipeline.resample_result(result, fps))
         elif fmt == "npz":
             motion = pipeline.result_motion(pipeline.resample_result(result, fps))
-            deps.model_module("amass").write_amass(target, motion)
+            deps.model_module("mocap.amass").write_amass(target, motion)
         written.append(str(target))
     if gt_options is not None and gt_options["render"]:
         from . import heatmap
@@ -280,7 +280,7 @@ def _export_bvh(target: Path, result) -> None:
     from . import deps, pipeline
 
     bvh = deps.model_module("convert").motion_to_bvh(result.local_rot, result.trans, result.fps)
-    deps.model_module("bvh").write_bvh(target, bvh)
+    deps.model_module("mocap.bvh").write_bvh(target, bvh)
 
 
 def _unique_stem(stem: str, used: set[str]) -> str:

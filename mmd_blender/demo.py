@@ -51,7 +51,7 @@ def _joint_track(result, fps: float):
     from . import deps, pipeline
 
     torch = deps.require_torch()
-    skeleton = deps.model_module("skeleton")
+    skeleton = deps.model_module("body.skeleton")
     res = pipeline.resample_result(result, fps)
     pos, _ = skeleton.forward_kinematics(res.local_rot.double(), res.trans.double(),
                                          skeleton.rest_joints(dtype=torch.float64))
@@ -88,9 +88,9 @@ def _make_stand_in_recording(path: Path) -> Path:
 
     from . import deps
 
-    rot = deps.model_module("rotations")
-    skeleton = deps.model_module("skeleton")
-    tracking = deps.model_module("tracking")
+    rot = deps.model_module("geom.rotations")
+    skeleton = deps.model_module("body.skeleton")
+    tracking = deps.model_module("tracking.recording")
     convert = deps.model_module("convert")
     n, fps = 600, 60.0
     t = torch.arange(n, dtype=torch.float64) / fps
@@ -144,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
         if not a.random:
             print("warning: no bundled weights (assets/mmd_weights.safetensors); using an UNTRAINED model, "
                   "the motion will not be meaningful", file=sys.stderr)
-        rec = deps.model_module("inference").Reconstructor.random(seed=a.seed)
+        rec = deps.model_module("nn.inference").Reconstructor.random(seed=a.seed)
     else:
         rec = pipeline.reconstructor(a.weights, a.device)
     w, h = (int(v) for v in a.size.lower().split("x"))

@@ -143,8 +143,8 @@ def ensurepip_command(python: str | None = None) -> list[str]:
 
 
 def available_devices() -> list[str]:
-    """Devices torch can run on here (via model.inference when importable); ["cpu"] as the floor."""
+    """Devices torch can run on here (via model.nn.inference when importable); ["cpu"] as the floor."""
     try:
-        return list(model_module("inference").available_devices())
+        return list(model_module("nn.inference").available_devices())
     except Exception:
         return ["cpu"]

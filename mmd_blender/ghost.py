@@ -23,9 +23,9 @@ WIRE_MODIFIER = "MMD ghost wire"
 def add_ghost(scene: bpy.types.Scene, motion: Any, *, name: str, frame_start: float | None = None,
               body: Any = None, proxy_mesh: bool = True, wire: bool = False, in_front: bool = True,
               protocol_skeleton: bool = True) -> bpy.types.Object:
-    """Key a ground-truth model.motion.Motion onto a new ghost armature (its collection is made too).
+    """Key a ground-truth model.body.motion.Motion onto a new ghost armature (its collection is made too).
 
-    ``body``: a model.body_mesh.BodyMesh (e.g. the user's SMPL mesh with the file's betas) whose rest
+    ``body``: a model.body.mesh.BodyMesh (e.g. the user's SMPL mesh with the file's betas) whose rest
     joints build the skeleton; else the skeleton is the protocol's (male zero shape, what the metrics
     compare against) when ``protocol_skeleton``, or the file's gender table.
     """
@@ -130,4 +130,4 @@ def _bone_colour(pb: bpy.types.PoseBone, srgb: tuple[float, float, float]) -> No
 
 
 def _linear(srgb: tuple[float, float, float]) -> tuple[float, ...]:
-    return tuple(float(v) for v in deps.model_module("colormap").srgb_to_linear(np.asarray(srgb)))
+    return tuple(float(v) for v in deps.model_module("eval.colormap").srgb_to_linear(np.asarray(srgb)))

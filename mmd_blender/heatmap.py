@@ -1,7 +1,7 @@
 """Per-joint error heatmaps on a reconstruction: a colour attribute on its body, bone colours, and
 ``mmd_error_cm`` custom properties animated per pose bone (graphable, saved with the file).
 
-The errors (N, 22) cm at the model rate, the take's metrics (model.evaluate's) and a summary are kept
+The errors (N, 22) cm at the model rate, the take's metrics (model.eval.evaluate's) and a summary are kept
 on the reconstruction armature (``mmd_heatmap``). A persistent frame-change handler recolours on
 every frame change: the errors at the frame (linear between model frames, like the F-curves), blended
 per vertex by the skinning weights, through the colour map, written with one foreach_set.
@@ -46,8 +46,8 @@ _WEIGHTS: dict[int, tuple[int, np.ndarray]] = {}
 def attach(scene: bpy.types.Scene, recon: bpy.types.Object, gt: bpy.types.Object | None, evaluation: Any,
            frame_start: float, *, source: str = "") -> None:
     """Store a pipeline.Evaluation on a reconstruction armature and show it (mesh, bones, F-curves)."""
-    evaluate = deps.model_module("evaluate")
-    hm = deps.model_module("heatmap")
+    evaluate = deps.model_module("eval.evaluate")
+    hm = deps.model_module("eval.heatmap")
     errors = np.ascontiguousarray(evaluation.errors, dtype=np.float64)
     summary = hm.summarise(errors, evaluation.fps)
     recon[PROP] = {
@@ -76,7 +76,7 @@ def attach(scene: bpy.types.Scene, recon: bpy.types.Object, gt: bpy.types.Object
 def _key_errors(scene: bpy.types.Scene, recon: bpy.types.Object, errors: np.ndarray, fps: float,
                 frame_start: float) -> None:
     """One F-curve per pose bone for its ``mmd_error_cm`` (keys at the model frames' scene times)."""
-    skeleton = deps.model_module("skeleton")
+    skeleton = deps.model_module("body.skeleton")
     for pb in recon.pose.bones:
         pb[ERROR_PROP] = 0.0
         ui = pb.id_properties_ui(ERROR_PROP)
@@ -150,7 +150,7 @@ def bodies(gt_motion: Any, smpl_folder: str = "") -> tuple[Any, Any, list[str]]:
     ground truth), else (None, None): the bundled body on each skeleton."""
     if not smpl_folder:
         return None, None, []
-    body_mesh = deps.model_module("body_mesh")
+    body_mesh = deps.model_module("body.mesh")
     betas = None if gt_motion.betas is None else gt_motion.betas.detach().cpu().double().numpy()
     gender = gt_motion.gender if gt_motion.gender in ("male", "female", "neutral") else "neutral"
     try:
@@ -208,7 +208,7 @@ def errors_of(obj: bpy.types.Object) -> tuple[np.ndarray, float, float]:
 
 
 def metrics_of(obj: bpy.types.Object) -> dict:
-    """The take's metrics as model.evaluate --json writes them (NaN as None)."""
+    """The take's metrics as model.eval.evaluate --json writes them (NaN as None)."""
     return json.loads(obj[PROP]["metrics"])
 
 
@@ -235,7 +235,7 @@ def _entry(obj: bpy.types.Object) -> _Entry | None:
     e = _ERRORS.get(key)
     if e is None or e.token != token:
         n = int(d["frames"])
-        errors = np.array(d["errors"], dtype=np.float64, copy=True).reshape(n, deps.model_module("skeleton").NUM_JOINTS)
+        errors = np.array(d["errors"], dtype=np.float64, copy=True).reshape(n, deps.model_module("body.skeleton").NUM_JOINTS)
         e = _Entry(token, errors, float(d["fps"]), float(d["frame_start"]))
         _ERRORS[key] = e
     return e
@@ -243,7 +243,7 @@ def _entry(obj: bpy.types.Object) -> _Entry | None:
 
 def skin_weights(body: bpy.types.Object) -> np.ndarray:
     """(V, 22) weights read from the body's vertex groups (cached per mesh until its vertex count changes)."""
-    skeleton = deps.model_module("skeleton")
+    skeleton = deps.model_module("body.skeleton")
     mesh = body.data
     key = mesh.as_pointer()
     hit = _WEIGHTS.get(key)
@@ -283,7 +283,7 @@ def frame_errors(obj: bpy.types.Object, scene: bpy.types.Scene, frame: float | N
     if frame is None:
         frame = scene.frame_current + scene.frame_subframe
     index = (frame - e.frame_start) / takes.scene_fps(scene) * e.fps
-    return deps.model_module("heatmap").errors_at(e.errors, index)
+    return deps.model_module("eval.heatmap").errors_at(e.errors, index)
 
 
 def update_object(scene: bpy.types.Scene, obj: bpy.types.Object, frame: float | None = None) -> None:
@@ -292,14 +292,14 @@ def update_object(scene: bpy.types.Scene, obj: bpy.types.Object, frame: float | 
     if errors is None:
         return
     lo, hi, name, bones = settings(scene)
-    hm = deps.model_module("heatmap")
+    hm = deps.model_module("eval.heatmap")
     body = rig.body_of(obj)
     if body is not None and body.data.color_attributes.get(ATTR) is not None:
         cols = hm.vertex_colours(skin_weights(body), errors, lo, hi, name)
         mesh = body.data
         mesh.color_attributes[ATTR].data.foreach_set("color", cols.ravel())
         mesh.update_tag()
-    cmap = deps.model_module("colormap")
+    cmap = deps.model_module("eval.colormap")
     srgb = cmap.apply(errors, lo, hi, name)
     for j, pb in enumerate(ordered_bones(obj)):
         if bones:
@@ -313,7 +313,7 @@ def update_object(scene: bpy.types.Scene, obj: bpy.types.Object, frame: float | 
 
 
 def ordered_bones(obj: bpy.types.Object) -> list[bpy.types.PoseBone]:
-    names = deps.model_module("skeleton").JOINT_NAMES
+    names = deps.model_module("body.skeleton").JOINT_NAMES
     return [obj.pose.bones[n] for n in names]
 
 
@@ -378,12 +378,12 @@ _HANDLERS = ((bpy.app.handlers.frame_change_pre, _on_frame_change), (bpy.app.han
 def export_csv(obj: bpy.types.Object, scene: bpy.types.Scene, path: str | Path) -> Path:
     """Per-frame per-joint errors (model rate) with each frame's scene frame and time."""
     errors, fps, start = errors_of(obj)
-    return deps.model_module("heatmap").write_errors_csv(path, errors, fps, start, takes.scene_fps(scene))
+    return deps.model_module("eval.heatmap").write_errors_csv(path, errors, fps, start, takes.scene_fps(scene))
 
 
 def export_json(obj: bpy.types.Object, path: str | Path) -> Path:
-    """The summary: the take's metrics (model.evaluate's keys), worst joints and frames, provenance."""
-    hm = deps.model_module("heatmap")
+    """The summary: the take's metrics (model.eval.evaluate's keys), worst joints and frames, provenance."""
+    hm = deps.model_module("eval.heatmap")
     errors, fps, _start = errors_of(obj)
     metrics = {k: (math.nan if v is None else v) for k, v in metrics_of(obj).items()}
     gt = ghost.ghost_of(obj)
@@ -412,7 +412,7 @@ def stage_render(scene: bpy.types.Scene, joints: np.ndarray, *, legend: bool = T
 def add_legend(scene: bpy.types.Scene, cam: bpy.types.Object, steps: int = 48) -> bpy.types.Object:
     """A colour bar with its values, fixed to the camera's lower left (rendered with the scene)."""
     lo, hi, name, _bones = settings(scene)
-    cmap = deps.model_module("colormap")
+    cmap = deps.model_module("eval.colormap")
     coll = takes.new_collection(scene, "MMD legend")
     depth, w, h = 1.0, 0.34, 0.022
     x0, y0 = -0.31, -0.16  # in the camera's view plane at `depth` (50 mm lens: half width 0.36)

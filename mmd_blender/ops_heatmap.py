@@ -23,7 +23,7 @@ def _take_ghost(scene: bpy.types.Scene, coll: bpy.types.Collection) -> bpy.types
 
 
 def _motion_of(obj: bpy.types.Object) -> object:
-    """The exact motion kept on an armature (rig.store_motion) as a model.motion.Motion."""
+    """The exact motion kept on an armature (rig.store_motion) as a model.body.motion.Motion."""
     from . import deps
 
     stored = rig.stored_motion(obj)
@@ -32,7 +32,7 @@ def _motion_of(obj: bpy.types.Object) -> object:
     res, _start = stored
     torch = deps.require_torch()
     betas = torch.tensor(list(obj["mmd_betas"]), dtype=torch.float32) if "mmd_betas" in obj.keys() else None
-    return deps.model_module("motion").Motion(res.local_rot, res.trans, res.fps,
+    return deps.model_module("body.motion").Motion(res.local_rot, res.trans, res.fps,
                                               gender=str(obj.get("mmd_file_gender", "male")), betas=betas,
                                               source=str(obj.get("mmd_source", obj.name)))
 
@@ -118,7 +118,7 @@ class MMD_OT_run_compare(bpy.types.Operator):
         self._ghost = _take_ghost(context.scene, coll)
         if self._ghost is None:
             raise ValueError(f"{coll.name} has no ground-truth ghost to compare with (use Benchmark Ground Truth)")
-        # the ghost keeps the ground truth exactly: the model gets model.evaluate's protocol input
+        # the ghost keeps the ground truth exactly: the model gets model.eval.evaluate's protocol input
         self._take.ground_truth = _motion_of(self._ghost)
         return job
 
@@ -311,7 +311,7 @@ class MMD_OT_export_errors(bpy.types.Operator, _HeatmapExport):
 
 
 class MMD_OT_export_summary(bpy.types.Operator, _HeatmapExport):
-    """Export the take's metrics (model.evaluate's keys), worst joints and frames as JSON"""
+    """Export the take's metrics (model.eval.evaluate's keys), worst joints and frames as JSON"""
 
     bl_idname = "mmd.export_summary"
     bl_label = "Export Summary (JSON)"

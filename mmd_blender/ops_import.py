@@ -11,7 +11,7 @@ from bpy_extras.io_utils import ImportHelper
 
 from . import pipeline, rig, takes
 
-# Values are model.tracking's (lower-cased); tests check they stay in its CONVENTIONS / UNITS / presets.
+# Values are model.tracking.recording's (lower-cased); tests check they stay in its CONVENTIONS / UNITS / presets.
 CONVENTION_ITEMS = [
     ("AUTO", "Auto", "Detect from the file (metadata header, else gravity and handedness)"),
     ("UNITY", "Unity", "Y-up, left-handed, +Z forward (Unity / Quest apps)"),

@@ -34,10 +34,10 @@ class Take:
     fps: float
     joints: np.ndarray                # (N, 3, 4, 4) head, left wrist, right wrist joint world transforms
     devices: np.ndarray | None = None  # (N, 3, 4, 4) device poses before offsets (None: ground truth)
-    offsets: dict | None = None        # model.tracking.Offsets.to_dict() turning devices into joints
+    offsets: dict | None = None        # model.tracking.recording.Offsets.to_dict() turning devices into joints
     kind: str = "tracking"             # or "ground_truth" (benchmark mode: input synthesised by FK)
     warnings: list[str] = field(default_factory=list)
-    ground_truth: Any = None           # model.motion.Motion in benchmark mode
+    ground_truth: Any = None           # model.body.motion.Motion in benchmark mode
 
     @property
     def num_frames(self) -> int:
@@ -48,15 +48,15 @@ class Take:
         return (self.num_frames - 1) / self.fps
 
     def sparse(self) -> Any:
-        """(N, 54) float32 torch tensor: the model input (model.features.sparse_from_globals).
+        """(N, 54) float32 torch tensor: the model input (model.body.features.sparse_from_globals).
 
         A ground-truth take that still holds its motion gets exactly the protocol input of
-        ``python -m model.evaluate`` (model.evaluate.sparse_input), so both report the same metrics.
+        ``python -m model.eval`` (model.eval.evaluate.sparse_input), so both report the same metrics.
         """
         torch = deps.require_torch()
         if self.ground_truth is not None and self.ground_truth.num_frames == self.num_frames:
-            return deps.model_module("evaluate").sparse_input(self.ground_truth)
-        features = deps.model_module("features")
+            return deps.model_module("eval.evaluate").sparse_input(self.ground_truth)
+        features = deps.model_module("body.features")
         m = torch.from_numpy(np.ascontiguousarray(self.joints, dtype=np.float64))
         return features.sparse_from_globals(m[..., :3, :3], m[..., :3, 3]).float()
 
@@ -76,8 +76,8 @@ def _stack(trk: Any) -> np.ndarray:
 
 
 def take_from_raw(raw: Any, offsets: Any, name: str, source: str) -> Take:
-    """Device poses (a model.tracking.Tracking loaded with offsets="none") + offsets -> Take."""
-    tracking = deps.model_module("tracking")
+    """Device poses (a model.tracking.recording.Tracking loaded with offsets="none") + offsets -> Take."""
+    tracking = deps.model_module("tracking.recording")
     off = offsets if isinstance(offsets, tracking.Offsets) else (
         tracking.offset_preset(offsets) if isinstance(offsets, str) else tracking.Offsets.from_dict(offsets))
     joints = tracking.apply_offsets(raw, off)
@@ -87,10 +87,10 @@ def take_from_raw(raw: Any, offsets: Any, name: str, source: str) -> Take:
 
 
 def load_tracking_take(path: str | Path, *, offsets: Any = "none", **options: Any) -> Take:
-    """A tracking file (CSV/TSV/JSONL/BVH) -> Take; options go to model.tracking.load_tracking."""
+    """A tracking file (CSV/TSV/JSONL/BVH) -> Take; options go to model.tracking.recording.load_tracking."""
     deps.require_torch()
     path = Path(path)
-    tracking = deps.model_module("tracking")
+    tracking = deps.model_module("tracking.recording")
     opts = {k: v for k, v in options.items() if v is not None}
     opts.setdefault("fps", MODEL_FPS)
     raw = tracking.load_tracking(path, offsets="none", **opts)
@@ -101,7 +101,7 @@ def take_from_matrices(times: np.ndarray, head: np.ndarray, left: np.ndarray, ri
                        name: str, source: str, offsets: str = "none", convention: str = "blender") -> Take:
     """Device world matrices sampled from scene objects (Blender world, metres) -> Take at the model rate."""
     deps.require_torch()
-    tracking = deps.model_module("tracking")
+    tracking = deps.model_module("tracking.recording")
     raw = tracking.tracking_from_matrices(np.asarray(times, dtype=np.float64), head, left, right,
                                           convention=convention, units="m", offsets="none", fps=MODEL_FPS,
                                           source=source)
@@ -112,15 +112,15 @@ def take_from_motion(motion: Any, name: str, source: str) -> Take:
     """Benchmark mode: a full-body SMPL motion -> Take whose input is the FK of head and wrists.
 
     The FK uses the protocol's skeleton (male zero shape, whatever the file's gender), as
-    model.evaluate does: the empties show exactly what the model is given.
+    model.eval.evaluate does: the empties show exactly what the model is given.
     """
     torch = deps.require_torch()
-    skeleton = deps.model_module("skeleton")
+    skeleton = deps.model_module("body.skeleton")
     rest = skeleton.rest_joints("male", dtype=torch.float64)
     local_rot, trans = motion.local_rot.double(), motion.trans.double()
     if abs(float(motion.fps) - MODEL_FPS) > 1e-6:
         local_rot, trans = deps.model_module("convert").resample(local_rot, trans, float(motion.fps), MODEL_FPS)
-        motion = deps.model_module("motion").Motion(local_rot, trans, MODEL_FPS, gender=motion.gender,
+        motion = deps.model_module("body.motion").Motion(local_rot, trans, MODEL_FPS, gender=motion.gender,
                                                      betas=motion.betas, source=motion.source, meta=motion.meta)
     pos, rot = skeleton.forward_kinematics(local_rot, trans, rest)
     idx = list(skeleton.SPARSE_JOINTS)
@@ -136,19 +136,19 @@ def load_motion_take(path: str | Path, fps: float = MODEL_FPS) -> Take:
     """AMASS .npz (or a full-body BVH) ground truth -> benchmark-mode Take."""
     deps.require_torch()
     path = Path(path)
-    motion = deps.model_module("motion_io").load_motion(path, fps=fps)
+    motion = deps.model_module("mocap.io").load_motion(path, fps=fps)
     return take_from_motion(motion, path.stem, str(path))
 
 
 def load_ground_truth(path: str | Path, fps: float = MODEL_FPS) -> Any:
-    """An AMASS .npz or full-body BVH (retargeted to SMPL) as a model.motion.Motion at ``fps``."""
+    """An AMASS .npz or full-body BVH (retargeted to SMPL) as a model.body.motion.Motion at ``fps``."""
     deps.require_torch()
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(2, "No such file", str(path))
     if path.suffix.lower() not in (".npz", ".bvh"):
         raise ValueError(f"{path.name}: ground truth must be an AMASS .npz or a full-body .bvh")
-    return deps.model_module("motion_io").load_motion(path, fps=fps)
+    return deps.model_module("mocap.io").load_motion(path, fps=fps)
 
 
 def load_any_take(path: str | Path, **tracking_options: Any) -> Take:
@@ -208,9 +208,9 @@ def resolve_device(device: str) -> str:
 
 
 def reconstructor(weights: str | Path | None = None, device: str = "auto") -> Any:
-    """A model.inference.Reconstructor, cached per (weights, device) so weights load once per session."""
+    """A model.nn.inference.Reconstructor, cached per (weights, device) so weights load once per session."""
     deps.require_torch()
-    inference = deps.model_module("inference")
+    inference = deps.model_module("nn.inference")
     if weights in (None, ""):
         weights = deps.bundled_weights()
     if weights is not None and not Path(weights).is_file():
@@ -231,14 +231,14 @@ def clear_cache() -> None:
 
 
 def cancelled_type() -> type[BaseException]:
-    """model.inference.Cancelled (the exception a cancelled run raises)."""
-    return deps.model_module("inference").Cancelled
+    """model.nn.inference.Cancelled (the exception a cancelled run raises)."""
+    return deps.model_module("nn.inference").Cancelled
 
 
 def calibrate_take(take: Take, frame_index: int) -> Take:
-    """New offsets from a T-pose at frame_index (model.tracking.calibrate_from_tpose), applied to the devices."""
+    """New offsets from a T-pose at frame_index (model.tracking.recording.calibrate_from_tpose), applied to the devices."""
     deps.require_torch()
-    tracking = deps.model_module("tracking")
+    tracking = deps.model_module("tracking.recording")
     if take.devices is None:
         raise ValueError(f"{take.name}: a ground-truth take has no device poses to calibrate")
     if not 0 <= frame_index < take.num_frames:
@@ -252,7 +252,7 @@ def calibrate_take(take: Take, frame_index: int) -> Take:
 
 def reconstruct(take: Take, rec: Any, *, steps: int | None = None, seed: int = 0, overlap: int | None = None,
                 progress: Progress | None = None, cancel: threading.Event | None = None) -> Result:
-    """Run the model on a take; raises model.inference.Cancelled when ``cancel`` gets set."""
+    """Run the model on a take; raises model.nn.inference.Cancelled when ``cancel`` gets set."""
     deps.require_torch()
     if abs(float(take.fps) - float(rec.fps)) > 1e-6:
         raise ValueError(f"{take.name}: input is {take.fps:g} fps but the model expects {rec.fps:g} fps")
@@ -268,15 +268,15 @@ def resample_result(result: Result, fps: float) -> Result:
 
 
 def result_motion(result: Result) -> Any:
-    """Result -> model.motion.Motion (for the npz / BVH writers)."""
-    return deps.model_module("motion").Motion(result.local_rot, result.trans, result.fps, source=result.name)
+    """Result -> model.body.motion.Motion (for the npz / BVH writers)."""
+    return deps.model_module("body.motion").Motion(result.local_rot, result.trans, result.fps, source=result.name)
 
 
 @dataclass
 class Evaluation:
-    """A reconstruction scored against ground truth at the model rate (model.evaluate's numbers)."""
+    """A reconstruction scored against ground truth at the model rate (model.eval.evaluate's numbers)."""
 
-    metrics: dict            # exactly model.metrics.RESULT_KEYS (model.evaluate.evaluate_motion)
+    metrics: dict            # exactly model.eval.metrics.RESULT_KEYS (model.eval.evaluate.evaluate_motion)
     errors: np.ndarray       # (N, 22) per-frame per-joint position error, cm
     fps: float
     warnings: list[str] = field(default_factory=list)
@@ -289,8 +289,8 @@ def evaluate_result(result: Result, ground_truth: Any) -> Evaluation:
     (with a warning), a rate mismatch resamples the result to the ground truth's rate.
     """
     torch = deps.require_torch()
-    evaluate = deps.model_module("evaluate")
-    motion_mod = deps.model_module("motion")
+    evaluate = deps.model_module("eval.evaluate")
+    motion_mod = deps.model_module("body.motion")
     warnings = []
     gt = ground_truth
     if abs(float(result.fps) - float(gt.fps)) > 1e-6:

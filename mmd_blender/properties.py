@@ -28,7 +28,7 @@ def _ghost_update(self: "MMDSceneSettings", context: bpy.types.Context) -> None:
 
 def legend_colour(settings: "MMDSceneSettings", k: int) -> tuple[float, float, float]:
     """sRGB colour of legend box k: the map at the middle of that box's value range."""
-    cmap = deps.model_module("colormap")
+    cmap = deps.model_module("eval.colormap")
     c = cmap.apply((k + 0.5) / LEGEND_STEPS, 0.0, 1.0, settings.heatmap_colormap.lower())
     return float(c[0]), float(c[1]), float(c[2])
 

@@ -25,7 +25,7 @@ def create_armature(scene: bpy.types.Scene, name: str, gender: str = "male",
     the object (``mmd_rest_joints``) so the keys are written for that skeleton.
     """
     convert = deps.model_module("convert")
-    skeleton = deps.model_module("skeleton")
+    skeleton = deps.model_module("body.skeleton")
     torch = deps.require_torch()
     if rest is None:
         rest_t = skeleton.rest_joints(gender, dtype=torch.float64)
@@ -76,7 +76,7 @@ def _build_bones(obj: bpy.types.Object, layout: "RigLayout") -> None:  # noqa: F
 
 def rest_joints_of(obj: bpy.types.Object) -> np.ndarray:
     """(22, 3) SMPL-axes rest joints the armature was built on (its own, else its gender's table)."""
-    skeleton = deps.model_module("skeleton")
+    skeleton = deps.model_module("body.skeleton")
     torch = deps.require_torch()
     if "mmd_rest_joints" in obj.keys():
         return np.array(obj["mmd_rest_joints"], dtype=np.float64, copy=True).reshape(skeleton.NUM_JOINTS, 3)
@@ -86,7 +86,7 @@ def rest_joints_of(obj: bpy.types.Object) -> np.ndarray:
 
 def bone_rest_rotations(obj: bpy.types.Object) -> np.ndarray:
     """(22, 3, 3) rest orientation of each SMPL bone in armature space, as Blender has it (matrix_local)."""
-    skeleton = deps.model_module("skeleton")
+    skeleton = deps.model_module("body.skeleton")
     out = np.empty((skeleton.NUM_JOINTS, 3, 3))
     for j, name in enumerate(skeleton.JOINT_NAMES):
         out[j] = np.array(obj.data.bones[name].matrix_local.to_3x3())
@@ -96,7 +96,7 @@ def bone_rest_rotations(obj: bpy.types.Object) -> np.ndarray:
 def write_motion(obj: bpy.types.Object, result: Result, action_name: str, frame_start: float) -> bpy.types.Action:
     """Key the result (already at the scene rate) onto the armature as one new Action; one key per frame."""
     convert = deps.model_module("convert")
-    skeleton = deps.model_module("skeleton")
+    skeleton = deps.model_module("body.skeleton")
     quat, loc = convert.rig_channels(result.local_rot, result.trans, bone_rest_rotations(obj), rest_joints_of(obj))
     frames = frame_start + np.arange(quat.shape[0], dtype=np.float64)
     action, owner = anim.new_action(obj, action_name)
@@ -116,7 +116,7 @@ def write_motion(obj: bpy.types.Object, result: Result, action_name: str, frame_
 
 
 def add_proxy_mesh(obj: bpy.types.Object, collection: bpy.types.Collection,
-                   body: "BodyMesh | None" = None) -> bpy.types.Object:  # noqa: F821 (model.body_mesh)
+                   body: "BodyMesh | None" = None) -> bpy.types.Object:  # noqa: F821 (model.body.mesh)
     """The armature's skinned body mesh: ``body`` when given (e.g. the user's SMPL mesh), else the bundled
     CC0 human re-posed onto the armature's rest skeleton, else (no asset) capsules."""
     if body is None:
@@ -137,14 +137,14 @@ def default_body(rest: np.ndarray) -> "BodyMesh | None":  # noqa: F821
         if not path.is_file():
             return None
         _BODY_CACHE.clear()  # one skeleton at a time is what a scene usually needs
-        _BODY_CACHE[key] = deps.model_module("body_mesh").load_body_mesh(rest, path)
+        _BODY_CACHE[key] = deps.model_module("body.mesh").load_body_mesh(rest, path)
     return _BODY_CACHE[key]
 
 
 def add_body_mesh(obj: bpy.types.Object, collection: bpy.types.Collection,
-                  body: "BodyMesh") -> bpy.types.Object:  # noqa: F821 (model.body_mesh.BodyMesh)
-    """A mesh object from a model.body_mesh.BodyMesh (SMPL axes), one vertex group per SMPL bone, skinned."""
-    skeleton = deps.model_module("skeleton")
+                  body: "BodyMesh") -> bpy.types.Object:  # noqa: F821 (model.body.mesh.BodyMesh)
+    """A mesh object from a model.body.mesh.BodyMesh (SMPL axes), one vertex group per SMPL bone, skinned."""
+    skeleton = deps.model_module("body.skeleton")
     mesh = bpy.data.meshes.new(f"{obj.name} body")
     mesh.from_pydata(body.to_z_up().tolist(), [], body.polygons())
     mesh.polygons.foreach_set("use_smooth", np.ones(len(mesh.polygons), dtype=bool))
@@ -167,7 +167,7 @@ def add_body_mesh(obj: bpy.types.Object, collection: bpy.types.Collection,
 
 def _bind(obj: bpy.types.Object, collection: bpy.types.Collection, mesh: bpy.types.Mesh) -> bpy.types.Object:
     """Mesh object parented to the armature with its 22 vertex groups and an Armature modifier."""
-    skeleton = deps.model_module("skeleton")
+    skeleton = deps.model_module("body.skeleton")
     body = bpy.data.objects.new(f"{obj.name} body", mesh)
     collection.objects.link(body)
     for name in skeleton.JOINT_NAMES:
@@ -189,7 +189,7 @@ def body_of(obj: bpy.types.Object) -> bpy.types.Object | None:
 
 def add_capsule_mesh(obj: bpy.types.Object, collection: bpy.types.Collection) -> bpy.types.Object:
     """The fallback body (no mesh asset): one capsule per bone plus a sphere per joint, rigidly skinned."""
-    skeleton = deps.model_module("skeleton")
+    skeleton = deps.model_module("body.skeleton")
     bm = bmesh.new()
     deform = bm.verts.layers.deform.verify()
     for j, name in enumerate(skeleton.JOINT_NAMES):
@@ -224,7 +224,7 @@ def add_result(scene: bpy.types.Scene, result: Result, *, name: str, frame_start
     """A new collection with a new armature keyed by the result; nothing is left behind if it fails.
 
     The result is resampled by time to the scene's frame rate and starts at frame_start (default: the
-    current frame); the scene's end frame grows to show all of it. ``body`` (a model.body_mesh.BodyMesh)
+    current frame); the scene's end frame grows to show all of it. ``body`` (a model.body.mesh.BodyMesh)
     replaces the default body mesh and its rest joints build the armature; ``rest`` alone sets the skeleton.
     The result itself (at its own rate) is kept on the armature (see :func:`stored_motion`).
     """

@@ -20,7 +20,7 @@ _FORMAT = 1
 def _matrix_to_loc_quat(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(N, 4, 4) -> locations (N, 3) and sign-continuous quaternions wxyz (N, 4)."""
     torch = deps.require_torch()
-    rotations = deps.model_module("rotations")
+    rotations = deps.model_module("geom.rotations")
     convert = deps.model_module("convert")
     q = rotations.matrix_to_quaternion(torch.from_numpy(np.ascontiguousarray(m[:, :3, :3], dtype=np.float64)))
     q = convert.make_quaternions_continuous(q)

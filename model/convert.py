@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import skeleton
-from .rotations import matrix_to_quaternion, quaternion_slerp, quaternion_to_matrix
+from .body import skeleton
+from .geom.rotations import matrix_to_quaternion, quaternion_slerp, quaternion_to_matrix
 
 Tensor = torch.Tensor
 
@@ -153,7 +153,7 @@ def motion_to_bvh(local_rot: Tensor | np.ndarray, trans: Tensor | np.ndarray, fp
     already Y-up). Only the world turns: G'_j = C^-1 G_j and p'_j = C^-1 p_j, so the root's local
     rotation becomes C^-1 L_0, its position C^-1 (rest[0] + trans), and every other joint keeps L_j.
     """
-    from . import bvh
+    from .mocap import bvh
 
     scale = {"m": 1.0, "cm": 100.0}[units]
     lr = np.asarray(local_rot, dtype=np.float64).copy()
@@ -186,8 +186,9 @@ def convert_file(path: str | Path, out: str | Path, *, weights: str | None = Non
                  steps: int | None = None, seed: int = 0, overlap: int | None = None,
                  show_progress: bool = True) -> Path:
     """Load a tracking file, reconstruct the body with MMD and write an AMASS-style .npz."""
-    from . import inference, tracking
-    from .motion import Motion
+    from .nn import inference
+    from .tracking import recording as tracking
+    from .body.motion import Motion
 
     trk = tracking.load_tracking(path)
     for w in getattr(trk, "warnings", ()) or ():
@@ -202,7 +203,7 @@ def convert_file(path: str | Path, out: str | Path, *, weights: str | None = Non
             bar.close()
     motion = Motion(result.local_rot.detach().cpu(), result.trans.detach().cpu(), float(result.fps),
                     source=str(path))
-    from . import amass
+    from .mocap import amass
 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -2,10 +2,10 @@ import numpy as np
 import pytest
 import torch
 
-from model import amass as A
-from model.motion import Motion
-from model.motion_io import MotionFormatError, iter_motion_files, load_motion
-from model.rotations import axis_angle_to_matrix
+from model.mocap import amass as A
+from model.body.motion import Motion
+from model.mocap.io import MotionFormatError, iter_motion_files, load_motion
+from model.geom.rotations import axis_angle_to_matrix
 
 
 def poses(n, width, seed=0):

@@ -10,7 +10,7 @@ import pytest
 from tests.test_blender_support import (ROOT, TINY, addon, bpy, synthetic_motion, tiny_model,  # noqa: F401
                                         write_recording)
 
-pytest.importorskip("model.tracking")
+pytest.importorskip("model.tracking.recording")
 
 
 def test_one_minute_recording_converts_headless_and_bad_files_are_skipped(addon, tiny_model, tmp_path, capsys):
@@ -68,8 +68,7 @@ def test_folder_input_fps_and_exports(addon, tiny_model, tmp_path, capsys):
 
 def test_bvh_export_reads_back_as_the_same_motion(addon, tiny_model, tmp_path, capsys):
     from mmd_blender import cli
-    from model import bvh
-
+    from model.mocap import bvh
     write_recording(tmp_path / "w.csv", synthetic_motion(n=60))
     rc = cli.main([str(tmp_path / "w.csv"), "-o", str(tmp_path / "o"), "--export", "bvh", "--quiet"])
     text = capsys.readouterr()
@@ -113,9 +112,9 @@ def test_summary_table_format():
 
 def test_model_convert_cli_writes_amass_npz(tmp_path):
     """python -m model.convert (no Blender): tracking file -> SMPL-H npz, here with an untrained model file."""
-    amass = pytest.importorskip("model.amass")
-    from model.inference import Reconstructor
-    from model.weights import save_weights
+    amass = pytest.importorskip("model.mocap.amass")
+    from model.nn.inference import Reconstructor
+    from model.nn.weights import save_weights
 
     rec = Reconstructor.random(TINY)
     weights = save_weights(tmp_path / "tiny.safetensors", rec.model, rec.cfg, rec.mean, rec.std)

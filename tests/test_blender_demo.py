@@ -6,7 +6,7 @@ import pytest
 
 from tests.test_blender_support import addon, bpy, synthetic_motion, write_recording  # noqa: F401
 
-pytest.importorskip("model.tracking")
+pytest.importorskip("model.tracking.recording")
 
 
 def test_demo_writes_blend_and_png(addon, tmp_path, capsys):

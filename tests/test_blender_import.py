@@ -9,7 +9,7 @@ import torch
 from tests.test_blender_support import (addon, bpy, joint_transforms, scene, synthetic_motion,  # noqa: F401
                                         write_recording)
 
-tracking = pytest.importorskip("model.tracking")
+tracking = pytest.importorskip("model.tracking.recording")
 
 
 def test_enum_values_are_load_tracking_values(addon):
@@ -160,9 +160,9 @@ def test_calibrate_ground_truth_take_is_refused(scene):
 
 
 def test_import_amass_ground_truth(scene, tmp_path):
-    amass = pytest.importorskip("model.amass")
+    amass = pytest.importorskip("model.mocap.amass")
     from mmd_blender import takes
-    from model.motion import Motion
+    from model.body.motion import Motion
 
     motion = synthetic_motion(n=120, fps=120.0)
     path = tmp_path / "gt_take.npz"

@@ -100,7 +100,7 @@ def test_zip_installs_enables_and_runs_from_the_vendored_model(built_zip, tmp_pa
     assert {"run", "import_tracking", "import_objects", "import_amass", "calibrate_tpose",
             "install_torch", "check_torch"} <= set(res["operators"])
     assert res["prefs_device"] == "AUTO"
-    assert res["vendored"] and res["model_module"] == "bl_ext.user_default.mmd_blender.model.skeleton"
+    assert res["vendored"] and res["model_module"] == "bl_ext.user_default.mmd_blender.model.body.skeleton"
     assert str(tmp_path / "user") in res["rest_file"] and "mmd_blender/model/data" in res["rest_file"]
     assert res["site_packages"].startswith(str(tmp_path / "user"))
     assert res["run"] == ["FINISHED"] and "synthetic" in res["actions"]

@@ -1,4 +1,4 @@
-"""The SMPL armature reproduces model.skeleton.forward_kinematics in Blender (bones evaluated by bpy)."""
+"""The SMPL armature reproduces model.body.skeleton.forward_kinematics in Blender (bones evaluated by bpy)."""
 from __future__ import annotations
 
 import math
@@ -9,8 +9,8 @@ import torch
 
 from tests.test_blender_support import addon, bpy, scene, synthetic_motion  # noqa: F401  (fixtures)
 
-from model import rotations as R
-from model import skeleton
+from model.geom import rotations as R
+from model.body import skeleton
 from model.convert import Y_UP_TO_Z_UP, resample, rig_layout
 
 
@@ -106,8 +106,8 @@ def test_layout_bones_point_at_children():
 
 @pytest.mark.parametrize("units", ["m", "cm"])
 def test_motion_to_bvh_round_trips_through_the_file(tmp_path, units):
-    """BVH export (Y-up): read back with model.bvh, its FK turned to Z-up is the SMPL FK."""
-    from model import bvh
+    """BVH export (Y-up): read back with model.mocap.bvh, its FK turned to Z-up is the SMPL FK."""
+    from model.mocap import bvh
     from model.convert import motion_to_bvh
 
     motion = synthetic_motion(n=40)

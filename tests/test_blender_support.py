@@ -46,7 +46,7 @@ def scene(addon):
 def tiny_model(monkeypatch, addon):
     """Every reconstructor the add-on asks for is an untrained tiny model (fast, deterministic)."""
     from mmd_blender import pipeline
-    from model.inference import Reconstructor
+    from model.nn.inference import Reconstructor
 
     rec = Reconstructor.random(TINY, seed=0, device="cpu")
     calls = []
@@ -62,9 +62,9 @@ def tiny_model(monkeypatch, addon):
 
 def synthetic_motion(n: int = 120, fps: float = 60.0, seed: int = 0):
     """A smooth, plausible-ish SMPL motion: standing, turning, swinging limbs, walking forward."""
-    from model import rotations as R
+    from model.geom import rotations as R
     from model.convert import Y_UP_TO_Z_UP
-    from model.motion import Motion
+    from model.body.motion import Motion
 
     g = torch.Generator().manual_seed(seed)
     t = torch.arange(n, dtype=torch.float64) / fps
@@ -82,8 +82,7 @@ def joint_transforms(motion) -> "np.ndarray":
     """(N, 3, 4, 4) FK head / left wrist / right wrist world transforms of a motion."""
     import numpy as np
 
-    from model import skeleton
-
+    from model.body import skeleton
     pos, rot = skeleton.forward_kinematics(motion.local_rot, motion.trans, skeleton.rest_joints(dtype=torch.float64))
     idx = list(skeleton.SPARSE_JOINTS)
     m = np.zeros((pos.shape[0], 3, 4, 4))
@@ -95,8 +94,7 @@ def joint_transforms(motion) -> "np.ndarray":
 
 def write_recording(path, motion, **kw) -> "np.ndarray":
     """What a headset + controllers would log for the motion (default: Unity axes, 72 Hz, Quest offsets)."""
-    from model import tracking
-
+    from model.tracking import recording as tracking
     j = joint_transforms(motion)
     args = dict(fmt="csv", convention="unity", rate_hz=72.0, offsets="quest", fps=motion.fps)
     args.update(kw)

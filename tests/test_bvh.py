@@ -3,8 +3,8 @@ import math
 import numpy as np
 import pytest
 
-from model import bvh as B
-from model.motion_io import MotionFormatError
+from model.mocap import bvh as B
+from model.mocap.io import MotionFormatError
 
 ORDERS = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
 

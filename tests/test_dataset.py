@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from model import dataset as D
-from model import features, skeleton
-from model.motion_io import load_motion
+from model.corpus import dataset as D
+from model.body import features
+from model.body import skeleton
+from model.mocap.io import load_motion
 
 TAKES = ("dataset-2_walk_normal_001", "dataset-2_run_active_001")
 

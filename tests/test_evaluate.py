@@ -9,9 +9,17 @@ import numpy as np
 import pytest
 import torch
 
-from model import baselines, evaluate, features, metrics, skeleton
-from model.motion import Motion
-from model.rotations import axis_angle_to_matrix
+from model.eval import baselines
+
+from model.eval import evaluate
+
+from model.body import features
+
+from model.eval import metrics
+
+from model.body import skeleton
+from model.body.motion import Motion
+from model.geom.rotations import axis_angle_to_matrix
 
 FPS = 60.0
 Y_UP_TO_Z_UP = axis_angle_to_matrix(torch.tensor([math.pi / 2, 0.0, 0.0]))
@@ -170,7 +178,7 @@ def test_plot_per_joint(tmp_path):
 
 
 def test_reconstructor_random_through_evaluate():
-    from model.inference import Reconstructor
+    from model.nn.inference import Reconstructor
 
     rec = Reconstructor.random(seed=0)
     takes = [evaluate.Take("a", lambda: make_motion(40, seed=16)), evaluate.Take("b", lambda: make_motion(9, seed=17))]
@@ -186,9 +194,8 @@ def test_reconstructor_random_through_evaluate():
 
 
 def _fake_cache(root, stems_by_split):
-    """A tiny model.dataset cache + split files (synthetic takes)."""
-    from model import dataset
-
+    """A tiny model.corpus.dataset cache + split files (synthetic takes)."""
+    from model.corpus import dataset
     (root / "takes").mkdir(parents=True)
     seed = 20
     for stems in stems_by_split.values():
@@ -222,8 +229,8 @@ def test_bandai_split_from_the_cache(tmp_path):
 
 
 def test_cli_with_weights_file(tmp_path, monkeypatch):
-    from model.inference import Reconstructor
-    from model.weights import save_weights
+    from model.nn.inference import Reconstructor
+    from model.nn.weights import save_weights
 
     rec = Reconstructor.random(seed=1)
     w = save_weights(tmp_path / "tiny.safetensors", rec.model, rec.cfg, rec.mean, rec.std)
@@ -239,7 +246,7 @@ def test_cli_with_weights_file(tmp_path, monkeypatch):
 
 
 def test_real_bvh_samples(samples_dir, tmp_path):
-    pytest.importorskip("model.retarget")
+    pytest.importorskip("model.mocap.retarget")
     files = sorted(samples_dir.glob("*.bvh"))
     walk = [f for f in files if "_walk_" in f.name][0]
     run = [f for f in files if "_run_" in f.name][0]

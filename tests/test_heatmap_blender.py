@@ -1,5 +1,5 @@
 """Ground truth, heatmaps and metrics in headless Blender (bpy 5.0): benchmark operator, colours against
-independently computed errors, save/reload, the panel's numbers, mmd_convert --gt vs model.evaluate,
+independently computed errors, save/reload, the panel's numbers, mmd_convert --gt vs model.eval.evaluate,
 exports, and the SMPL-mesh path with a synthetic model file."""
 from __future__ import annotations
 
@@ -16,14 +16,13 @@ import torch
 from tests.test_blender_support import ROOT, TINY, addon, bpy, scene, synthetic_motion, tiny_model  # noqa: F401
 from tests.test_heatmap_model import synthetic_smpl_model
 
-pytest.importorskip("model.tracking")
+pytest.importorskip("model.tracking.recording")
 
 
 @pytest.fixture
 def gt_file(tmp_path):
     """A short ground-truth take as an AMASS npz (SMPL-H layout, betas)."""
-    from model import amass
-
+    from model.mocap import amass
     motion = synthetic_motion(n=72, seed=5)
     motion.betas = torch.linspace(-1.0, 1.0, 16)
     path = tmp_path / "walk.npz"
@@ -33,8 +32,9 @@ def gt_file(tmp_path):
 
 def independent_errors(rec, gt_path, seed: int = 0) -> np.ndarray:
     """(N, 22) cm computed here from scratch: the protocol input, the model, FK, distances."""
-    from model import amass, features, skeleton
-
+    from model.mocap import amass
+    from model.body import features
+    from model.body import skeleton
     gt = amass.read_amass(gt_path)
     rest = skeleton.rest_joints("male")
     out = rec.run(features.sparse_from_motion(gt.local_rot.float(), gt.trans.float(), rest), seed=seed)
@@ -45,7 +45,7 @@ def independent_errors(rec, gt_path, seed: int = 0) -> np.ndarray:
 
 
 def vertex_group_weights(body) -> np.ndarray:
-    from model.skeleton import JOINT_NAMES
+    from model.body.skeleton import JOINT_NAMES
 
     w = np.zeros((len(body.data.vertices), 22))
     names = {vg.index: vg.name for vg in body.vertex_groups}
@@ -72,8 +72,7 @@ def benchmark(gt_file):
 
 def test_benchmark_colours_equal_the_colour_map_of_independent_errors(scene, tiny_model, gt_file):
     from mmd_blender import heatmap, rig
-    from model import colormap
-
+    from model.eval import colormap
     recon, gt = benchmark(gt_file)
     assert recon.get("mmd_role") == "reconstruction" and gt.get("mmd_role") == "ground_truth"
     assert recon.animation_data.action is not gt.animation_data.action
@@ -160,18 +159,17 @@ class _Layout:
 
 def test_panel_metrics_equal_model_evaluate(scene, tiny_model, gt_file):
     from mmd_blender import heatmap, panels
-    from model import evaluate
-
+    from model.eval import evaluate
     recon, _gt = benchmark(gt_file)
     expected = evaluate.evaluate_takes(tiny_model, evaluate.file_takes([gt_file]), seed=0, progress=False).metrics
     stored = heatmap.metrics_of(recon)
-    assert stored == evaluate.result_json(expected)  # the very numbers model.evaluate computes
+    assert stored == evaluate.result_json(expected)  # the very numbers model.eval.evaluate computes
     log: list = []
     panels.MMD_PT_heatmap.draw(SimpleNamespace(layout=_Layout(log)), bpy.context)
     labels = [t for kind, t in log if kind == "label"]
     for label, value in panels.metric_rows(expected):
         i = labels.index(label)
-        assert labels[i + 1] == value  # e.g. "MPJPE [cm]" then "12.34", formatted as model.evaluate's table
+        assert labels[i + 1] == value  # e.g. "MPJPE [cm]" then "12.34", formatted as model.eval.evaluate's table
     assert {"MPJRE [deg]", "MPJPE [cm]", "MPJVE [cm/s]", "Hand PE [cm]", "Upper PE [cm]", "Lower PE [cm]",
             "Root PE [cm]", "Jitter [1e2 m/s^3]"} <= set(labels)
     summary = heatmap.summary_of(recon)
@@ -185,8 +183,7 @@ def test_panel_metrics_equal_model_evaluate(scene, tiny_model, gt_file):
 
 def test_jump_to_worst_frame_and_exports(scene, tiny_model, gt_file, tmp_path):
     from mmd_blender import heatmap
-    from model import heatmap as hm
-
+    from model.eval import heatmap as hm
     recon, _gt = benchmark(gt_file)
     errors, fps, _start = heatmap.errors_of(recon)
     worst = int(np.argmax(errors.mean(axis=1)))
@@ -204,8 +201,7 @@ def test_jump_to_worst_frame_and_exports(scene, tiny_model, gt_file, tmp_path):
 def test_import_ground_truth_scores_an_existing_result(scene, tiny_model, gt_file):
     """Run MMD on a take, then bring its ground truth in: the ghost lines up and the result is scored."""
     from mmd_blender import ghost, heatmap, pipeline, rig, takes
-    from model import evaluate
-
+    from model.eval import evaluate
     take = pipeline.load_motion_take(gt_file)
     take.ground_truth = None  # as if the take came from elsewhere
     scene.frame_current = 11
@@ -223,8 +219,8 @@ def test_import_ground_truth_scores_an_existing_result(scene, tiny_model, gt_fil
 
 def test_mmd_convert_benchmark_matches_model_evaluate(addon, gt_file, tmp_path):
     from mmd_blender import cli, heatmap
-    from model.inference import Reconstructor
-    from model.weights import save_weights
+    from model.nn.inference import Reconstructor
+    from model.nn.weights import save_weights
 
     rec = Reconstructor.random(TINY, seed=1)
     weights = save_weights(tmp_path / "tiny.safetensors", rec.model, rec.cfg, rec.mean, rec.std)
@@ -236,7 +232,7 @@ def test_mmd_convert_benchmark_matches_model_evaluate(addon, gt_file, tmp_path):
                                                      "walk_metrics.json"]
     # same device and thread count as this process (the addon fixture runs torch on 1 thread): bit-identical
     env = dict(os.environ, OMP_NUM_THREADS=str(torch.get_num_threads()), MKL_NUM_THREADS=str(torch.get_num_threads()))
-    proc = subprocess.run([sys.executable, "-m", "model.evaluate", "--data", str(gt_file), "--weights", str(weights),
+    proc = subprocess.run([sys.executable, "-m", "model.eval", "--data", str(gt_file), "--weights", str(weights),
                            "--seed", "7", "--device", "cpu", "--json", str(tmp_path / "eval.json"), "--no-progress"],
                           cwd=ROOT, capture_output=True, text=True, timeout=300, env=env)
     assert proc.returncode == 0, proc.stderr
@@ -285,8 +281,7 @@ def test_smpl_mesh_from_a_synthetic_model_file(scene, gt_file, tmp_path):
     smplx = pytest.importorskip("smplx", reason="smplx is not installed: the SMPL-mesh path is optional "
                                                 "(pip install --no-deps smplx to test it)")
     from mmd_blender import ghost, heatmap, pipeline, rig
-    from model import body_mesh
-
+    from model.body import mesh as body_mesh
     folder = tmp_path / "models"
     data = synthetic_smpl_model(folder / "smpl" / "SMPL_MALE.npz")
     motion = pipeline.load_ground_truth(gt_file)
@@ -301,7 +296,7 @@ def test_smpl_mesh_from_a_synthetic_model_file(scene, gt_file, tmp_path):
     ev = body.evaluated_get(dg).to_mesh()
     got = np.array([v.co[:] for v in ev.vertices])
     body.evaluated_get(dg).to_mesh_clear()
-    from model.rotations import matrix_to_axis_angle
+    from model.geom.rotations import matrix_to_axis_angle
 
     aa = matrix_to_axis_angle(motion.local_rot[k].double()).reshape(1, 66)
     full = torch.cat([aa, torch.zeros(1, 6, dtype=torch.float64)], dim=1)
@@ -320,8 +315,7 @@ def test_smpl_mesh_from_a_synthetic_model_file(scene, gt_file, tmp_path):
 
 def test_panels_draw_without_a_heatmap_and_legend_follows_the_map(scene):
     from mmd_blender import panels
-    from model import colormap
-
+    from model.eval import colormap
     log: list = []
     for panel in (panels.MMD_PT_main, panels.MMD_PT_heatmap):
         panel.draw(SimpleNamespace(layout=_Layout(log)), bpy.context)

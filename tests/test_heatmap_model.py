@@ -9,8 +9,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from model import body_mesh, colormap, heatmap, skeleton
-from model.metrics import RESULT_KEYS
+from model.body import mesh as body_mesh
+
+from model.eval import colormap
+
+from model.eval import heatmap
+
+from model.body import skeleton
+from model.eval.metrics import RESULT_KEYS
 
 ROOT = Path(__file__).resolve().parents[1]
 

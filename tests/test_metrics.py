@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from model import metrics as M
-from model import skeleton
-from model.rotations import axis_angle_to_matrix
+from model.eval import metrics as M
+from model.body import skeleton
+from model.geom.rotations import axis_angle_to_matrix
 
 FPS = 60.0
 N = 40

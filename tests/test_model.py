@@ -7,11 +7,13 @@ import textwrap
 import pytest
 import torch
 
-from model import features, skeleton
-from model.diffusion import Diffusion, cosine_alphas_cumprod, respaced_timesteps
-from model.inference import Cancelled, Reconstructor
-from model.network import CONFIGS, build_denoiser, count_parameters, named_config
-from model.weights import load_weights, read_info, save_weights
+from model.body import features
+
+from model.body import skeleton
+from model.nn.diffusion import Diffusion, cosine_alphas_cumprod, respaced_timesteps
+from model.nn.inference import Cancelled, Reconstructor
+from model.nn.network import CONFIGS, build_denoiser, count_parameters, named_config
+from model.nn.weights import load_weights, read_info, save_weights
 from tests.conftest import ROOT
 
 SMALL = dict(latent=16, window=96, blocks=[1, 1, 1, 1, 1])
@@ -166,7 +168,7 @@ def test_hour_long_recording_stays_under_2gb():
     # a fresh process, so its peak RSS is this job's alone
     code = textwrap.dedent("""
         import resource, torch
-        from model.inference import Reconstructor
+        from model.nn.inference import Reconstructor
         rec = Reconstructor.random(dict(latent=8, window=96, blocks=[1, 1, 1, 1, 1]))
         out = rec.run(torch.zeros(216000, 54), steps=1, batch_windows=64)
         assert out.local_rot.shape[0] == 216000

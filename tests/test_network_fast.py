@@ -10,8 +10,10 @@ import hashlib
 import pytest
 import torch
 
-from model import network, scan_cpu
-from model.network import build_denoiser, named_config
+from model.nn import network
+
+from model.nn.ops import scan_cpu
+from model.nn.network import build_denoiser, named_config
 
 needs_kernel = pytest.mark.skipif(not scan_cpu.available(), reason="compiled scan kernel unavailable")
 
@@ -88,7 +90,7 @@ def test_training_path_is_the_plain_one_and_has_gradients() -> None:
 @needs_kernel
 @pytest.mark.parametrize("reverse_from", [0, 1, 2])
 def test_conv_and_fused_scan_kernels_match_torch(reverse_from: int) -> None:
-    from model.scan import selective_scan_reference
+    from model.nn.ops.scan import selective_scan_reference
 
     G, B, L, E, N, R = 2, 3, 11, 40, 16, 4
     g = torch.Generator().manual_seed(0)

@@ -3,9 +3,9 @@ import math
 import pytest
 import torch
 
-from model import rotations as R
-from model.motion import Motion
-from model.resample import output_times, resample_motion, resample_tracks
+from model.geom import rotations as R
+from model.body.motion import Motion
+from model.mocap.resample import output_times, resample_motion, resample_tracks
 
 AXIS = torch.tensor([0.3, -0.5, 0.8], dtype=torch.float64)
 AXIS = AXIS / AXIS.norm()

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from model import bvh as B
-from model import retarget as RT
-from model import skeleton
-from model.motion_io import MotionFormatError, load_motion
+from model.mocap import bvh as B
+from model.mocap import retarget as RT
+from model.body import skeleton
+from model.mocap.io import MotionFormatError, load_motion
 
 WALK = "dataset-2_walk_normal_001.bvh"
 

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from model import bvh as B
-from model import rotations as R
-from model import rotations_np as N
-from model import tracking as TR
-from model import tracking_formats as tf
+from model.mocap import bvh as B
+from model.geom import rotations as R
+from model.geom import rotations_np as N
+from model.tracking import recording as TR
+from model.tracking import formats as tf
 from tests.conftest import ROOT
 
 ORDERS = ["".join(p) for p in itertools.permutations("XYZ")]
@@ -166,11 +166,11 @@ import sys
 
 sys.modules["torch"] = None  # any `import torch` (or torch.*) now raises ImportError, as in a stock Blender
 import numpy as np
-import model.rotations_np, model.tracking_formats, model.tracking, model.bvh
+import model.geom.rotations_np, model.tracking.formats, model.tracking.recording, model.mocap.bvh
 assert sys.modules["torch"] is None
-b = model.bvh.parse_bvh("HIERARCHY\nROOT Hips\n{\n OFFSET 0 0 0\n CHANNELS 3 Zrotation Xrotation Yrotation\n"
+b = model.mocap.bvh.parse_bvh("HIERARCHY\nROOT Hips\n{\n OFFSET 0 0 0\n CHANNELS 3 Zrotation Xrotation Yrotation\n"
                         " End Site\n {\n OFFSET 0 1 0\n }\n}\nMOTION\nFrames: 1\nFrame Time: 0.1\n10 20 30\n")
-assert np.allclose(model.bvh.local_to_channels(b), [[10, 20, 30]])
+assert np.allclose(model.mocap.bvh.local_to_channels(b), [[10, 20, 30]])
 print("ok")
 '''
 

@@ -4,8 +4,8 @@ import math
 import pytest
 import torch
 
-from model import rotations as R
-from model import skeleton
+from model.geom import rotations as R
+from model.body import skeleton
 from tests.conftest import SHARED
 
 

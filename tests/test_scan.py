@@ -2,8 +2,8 @@
 import pytest
 import torch
 
-from model import scan_cpu
-from model.scan import mamba_ssm_available, selective_scan
+from model.nn.ops import scan_cpu
+from model.nn.ops.scan import mamba_ssm_available, selective_scan
 
 # (B, L, E, N) shapes the default model uses (batch 2 = both directions fused; E = 2 * width):
 # temporal E1/D2 (96, 256), E2/D1 (48, 512), M (24, 1024); spatial tokens 128/256/512 with E 192/96/48.

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import torch
 
-from model import rotations as R
-from model import skeleton
-from model import tracking as T
-from model import tracking_formats as tf
-from model.features import sparse_from_globals
+from model.geom import rotations as R
+from model.body import skeleton
+from model.tracking import recording as T
+from model.tracking import formats as tf
+from model.body.features import sparse_from_globals
 from tests.conftest import ROOT
 
 DATA = Path(__file__).resolve().parent / "data" / "tracking"
@@ -91,7 +91,7 @@ def _ext(fmt: str) -> str:
 # --------------------------------------------------------------------------------------------------
 
 def test_import_without_torch():
-    code = ("import sys; sys.modules['torch'] = None; import model.tracking as t; "
+    code = ("import sys; sys.modules['torch'] = None; import model.tracking.recording as t; "
             "import numpy as np; m = np.tile(np.eye(4), (3, 1, 1)); m[:, 2, 3] = 1.6; "
             "tr = t.tracking_from_matrices([0, .1, .2], m, m, m); print(tr.num_frames)")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)

@@ -3,9 +3,11 @@ import json
 
 import torch
 
-from model import dataset, train
-from model.inference import Reconstructor
-from model.weights import read_info
+from model.corpus import dataset
+
+from model.train import loop as train
+from model.nn.inference import Reconstructor
+from model.nn.weights import read_info
 
 
 def test_train_resume_export(tmp_path, samples_dir):

@@ -39,8 +39,8 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import torch
 
-from . import skeleton
-from .rotations import matrix_to_axis_angle
+from ..body import skeleton
+from ..geom.rotations import matrix_to_axis_angle
 
 Tensor = torch.Tensor
 

@@ -32,19 +32,16 @@ import numpy as np
 
 # numpy rotation helpers (matrices act on column vectors; quaternions scalar-first w, x, y, z); also
 # public names of this module (tests and tools import them from here)
-from .rotations_np import (axis_rotation, euler_to_matrix, matrix_to_euler, matrix_to_quat, quat_slerp,
+from ..errors import TrackingFormatError
+from ..mocap import bvh as bvh_mod
+from ..geom.rotations_np import (axis_rotation, euler_to_matrix, matrix_to_euler, matrix_to_quat, quat_slerp,
                            quat_to_matrix)
 
 DEVICES: tuple[str, ...] = ("head", "left", "right")
 
 
-class TrackingFormatError(ValueError):
-    """A tracking file that cannot be read; the message is one line naming file, line and field."""
-
-
 def _err(path: str, msg: str, line: int | None = None) -> TrackingFormatError:
-    where = f"{path}: line {line}: " if line is not None else f"{path}: "
-    return TrackingFormatError((where + msg).replace("\r", " ").replace("\n", " "))
+    return TrackingFormatError(msg, path=path, line=line)
 
 
 def _short(value: Any, n: int = 40) -> str:
@@ -836,16 +833,7 @@ def bvh_devices(names: Sequence[str]) -> dict[str, int]:
 def read_bvh(path: str) -> RawRecording:
     """Read a tracking BVH: global pose of the head and hand joints per frame (file axes/units)."""
     path = str(path)
-    try:
-        from . import bvh as bvh_mod  # lazy: only BVH reading needs model.bvh (and model.motion_io)
-    except ImportError as e:
-        raise ImportError(f"{path}: reading BVH needs model.bvh, which could not be imported ({e})") from e
-    try:
-        b = bvh_mod.read_bvh(path)
-    except TrackingFormatError:
-        raise
-    except ValueError as e:  # BVHError: already "file: line n: ..."
-        raise TrackingFormatError(str(e).replace("\n", " ")) from None
+    b = bvh_mod.read_bvh(path)  # a malformed file raises BVHError (an InputError naming file and line)
     found = bvh_devices(b.names)
     missing = [d for d in DEVICES if d not in found]
     if missing:

@@ -1,6 +1,6 @@
 """Bandai Namco training data: BVH -> SMPL cache, deterministic splits, window sampler.
 
-    python -m model.dataset --src ~/.cache/mmd-data/Bandai-Namco-Research-Motiondataset-2 \\
+    python -m model.corpus.dataset --src ~/.cache/mmd-data/Bandai-Namco-Research-Motiondataset-2 \\
                             --cache ~/.cache/mmd-data/cache
 
 converts every take (BVH -> `retarget` -> 60 fps by time) into ``<cache>/takes/<stem>.npz``
@@ -34,12 +34,13 @@ from typing import Iterator, Sequence
 import numpy as np
 import torch
 
-from . import features, skeleton
-from .motion import Motion
-from .motion_io import iter_motion_files, load_motion
+from ..body import features
+from ..body import skeleton
+from ..body.motion import Motion
+from ..mocap.io import iter_motion_files, load_motion
+from ..paths import SPLITS_DIR
 
 Tensor = torch.Tensor
-SPLITS_DIR = Path(__file__).resolve().parent.parent / "splits"
 SPLIT_NAMES = ("train", "val", "test")
 SPLIT_FRACTIONS = (0.8, 0.1, 0.1)
 SPLIT_SALT = "bandai-namco-2/v1"
@@ -122,7 +123,7 @@ def read_split(split: str | Path | Sequence[str], splits_dir: str | Path | None 
     if not p.is_file():
         p = split_path(str(split), splits_dir, dataset)
     if not p.is_file():
-        raise FileNotFoundError(f"{p}: split file not found (run python -m model.dataset --write-splits)")
+        raise FileNotFoundError(f"{p}: split file not found (run python -m model.corpus.dataset --write-splits)")
     return [ln.strip() for ln in p.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
 
 
@@ -328,7 +329,7 @@ class WindowSampler:
 
 def main(argv: list[str] | None = None) -> int:
     """CLI: write the splits if needed, then build the cache."""
-    ap = argparse.ArgumentParser(prog="python -m model.dataset", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m model.corpus.dataset", description=__doc__.split("\n\n")[0])
     ap.add_argument("--src", type=Path, nargs="+", default=[Path("~/.cache/mmd-data/Bandai-Namco-Research-Motiondataset-2"),
                                                        Path("~/.cache/mmd-data/Bandai-Namco-Research-Motiondataset-1")],
                     help="dataset roots (or folders of BVH files); default: Bandai-2 and Bandai-1")

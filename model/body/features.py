@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 
 from . import skeleton
-from .rotations import matrix_to_6d, sixd_to_matrix
+from ..geom.rotations import matrix_to_6d, sixd_to_matrix
 
 Tensor = torch.Tensor
 

@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import colormap, skeleton
+from . import colormap
+from ..body import skeleton
 
 
 def errors_at(errors: np.ndarray, index: float) -> np.ndarray:

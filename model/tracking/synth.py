@@ -1,6 +1,6 @@
 """Make the bundled sample VR recording from a full-body mocap take.
 
-    python -m model.sample_recording TAKE.bvh -o assets/sample_vr_recording.csv
+    python -m model.tracking.synth TAKE.bvh -o assets/sample_vr_recording.csv
 
 The take is retargeted to SMPL, its head and wrist joints are turned back into what a Meta Quest
 would have logged (the `quest` device offsets undone), written in Unity's convention (Y-up,
@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import skeleton
-from .motion_io import load_motion
-from .tracking import write_device_recording
+from ..body import skeleton
+from ..mocap.io import load_motion
+from .recording import write_device_recording
 
 
 def joint_transforms(path: str | Path) -> np.ndarray:

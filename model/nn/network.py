@@ -18,9 +18,9 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from . import scan_cpu
-from .features import POSE_DIM, SPARSE_DIM
-from .scan import mamba_ssm_available, selective_scan
+from .ops import scan_cpu
+from ..body.features import POSE_DIM, SPARSE_DIM
+from .ops.scan import mamba_ssm_available, selective_scan
 
 Tensor = torch.Tensor
 

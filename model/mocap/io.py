@@ -13,16 +13,14 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING, Iterable
 
+from ..errors import MotionFormatError
+
 if TYPE_CHECKING:  # pragma: no cover - model.motion imports torch; the readers import it when they run
-    from .motion import Motion
+    from ..body.motion import Motion
 
 SUPPORTED_SUFFIXES = (".npz", ".bvh")
 # AMASS folders hold per-subject body-shape files beside the takes; they are not motions.
 _SKIP_NAMES = {"shape.npz"}
-
-
-class MotionFormatError(ValueError):
-    """A motion file that cannot be read (the message names the file and the line or field)."""
 
 
 def load_motion(path: str | Path, joint_map: str | Path | dict | None = None,

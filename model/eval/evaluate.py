@@ -1,8 +1,8 @@
 """Benchmark evaluation: ground-truth takes -> synthetic tracking input -> reconstruction -> Table 1.
 
-    python -m model.evaluate --weights W --data PATHS... [--json OUT] [--steps K] [--seed S]
+    python -m model.eval --weights W --data PATHS... [--json OUT] [--steps K] [--seed S]
                              [--device cpu] [--joint-map MAP] [--split test]
-    python -m model.evaluate --baseline mean_pose --baseline nearest --data bandai:test \
+    python -m model.eval --baseline mean_pose --baseline nearest --data bandai:test \
                              --per-joint-png out/per_joint.png
 
 ``--data`` takes AMASS .npz files, BVH files, folders of them, or ``bandai:SPLIT`` (``bandai`` alone
@@ -27,8 +27,10 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from . import features, metrics, skeleton
-from .motion import Motion
+from ..body import features
+from . import metrics
+from ..body import skeleton
+from ..body.motion import Motion
 
 Tensor = torch.Tensor
 
@@ -160,22 +162,22 @@ def _progress(items: Sequence[Any], desc: str, enabled: bool) -> Any:
 
 def file_takes(paths: Sequence[str | Path], *, joint_map: Any = None, fps: float = 60.0) -> list[Take]:
     """Takes for AMASS .npz / BVH files and folders (through ``model.motion_io``)."""
-    from . import motion_io
+    from ..mocap import io as motion_io
 
     files = motion_io.iter_motion_files([Path(p) for p in paths])
     return [Take(str(f), (lambda f=f: motion_io.load_motion(f, joint_map=joint_map, fps=fps))) for f in files]
 
 
-DEFAULT_CACHE = Path("~/.cache/mmd-data/cache")  # python -m model.dataset --cache default
+DEFAULT_CACHE = Path("~/.cache/mmd-data/cache")  # python -m model.corpus.dataset --cache default
 
 
 def split_takes(split: str, *, cache: str | Path | None = None, fps: float = 60.0) -> list[Take]:
     """Takes of a Bandai split from the ``model.dataset`` cache, each loaded only when evaluated."""
-    from . import dataset
+    from ..corpus import dataset
 
     root = Path(cache or DEFAULT_CACHE).expanduser()
     if not (root / "takes").is_dir():
-        raise FileNotFoundError(f"{root}: no Bandai cache (build it with python -m model.dataset --cache {root})")
+        raise FileNotFoundError(f"{root}: no Bandai cache (build it with python -m model.corpus.dataset --cache {root})")
 
     def load(stem: str) -> Motion:
         found = dataset.load_split_motions(root, [stem])
@@ -183,7 +185,7 @@ def split_takes(split: str, *, cache: str | Path | None = None, fps: float = 60.
             raise FileNotFoundError(f"{stem}: not in the cache {root}")
         m = found[0]
         if abs(m.fps - fps) > 1e-9:
-            from .resample import resample_motion
+            from ..mocap.resample import resample_motion
             m = resample_motion(m, fps)
         return m
 
@@ -217,7 +219,7 @@ def evaluate_files(method: Method | str | Path | None, paths: Sequence[str | Pat
 
 
 def load_reconstructor(weights: str | Path | None, device: str = "cpu") -> Method:
-    from .inference import Reconstructor
+    from ..nn.inference import Reconstructor
 
     return Reconstructor(weights=None if weights is None else str(weights), device=device)
 
@@ -297,7 +299,7 @@ def result_json(result: dict[str, float]) -> dict[str, Any]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m model.evaluate", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m model.eval", description=__doc__.split("\n\n")[0])
     p.add_argument("--weights", action="append", default=[], metavar="W",
                    help="model weights (repeat to compare several); default: the Reconstructor's default weights")
     p.add_argument("--baseline", action="append", default=[], choices=["mean_pose", "nearest"],

@@ -26,9 +26,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import features, skeleton
-from .motion import Motion
-from .rotations import matrix_to_quaternion, quaternion_to_matrix, sixd_to_matrix
+from ..body import features
+from ..body import skeleton
+from ..body.motion import Motion
+from ..geom.rotations import matrix_to_quaternion, quaternion_to_matrix, sixd_to_matrix
 
 Tensor = torch.Tensor
 

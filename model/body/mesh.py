@@ -33,9 +33,10 @@ from pathlib import Path
 import numpy as np
 
 from . import skeleton
+from ..paths import ASSETS_DIR
 
 ASSET_NAME = "body_mesh.npz"
-DEFAULT_ASSET = Path(__file__).resolve().parent.parent / "assets" / ASSET_NAME
+DEFAULT_ASSET = ASSETS_DIR / ASSET_NAME
 NUM_JOINTS = skeleton.NUM_JOINTS
 _FORMAT = 1
 

@@ -18,9 +18,9 @@ import torch
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
-from .diffusion import Diffusion
-from .network import ModelConfig, build_denoiser, count_parameters, named_config
-from .weights import LICENCE_NOTE, save_weights
+from ..nn.diffusion import Diffusion
+from ..nn.network import ModelConfig, build_denoiser, count_parameters, named_config
+from ..nn.weights import LICENCE_NOTE, save_weights
 
 Tensor = torch.Tensor
 
@@ -124,7 +124,9 @@ def window_metrics(model, diffusion: Diffusion, batches: list[tuple[Tensor, Tens
     Root translation from the tracked head as at inference, for prediction and ground truth alike
     (the ground truth's head is exactly its FK head, so its root comes back unchanged).
     """
-    from . import features, metrics, skeleton
+    from ..body import features
+    from ..eval import metrics
+    from ..body import skeleton
     model.eval()
     rest = skeleton.rest_joints("male")
     g = torch.Generator().manual_seed(4321)
@@ -161,7 +163,8 @@ def fk_loss(mean: Tensor, std: Tensor, w_pos: float, w_vel: float):
 
     Acts on the un-normalised x0 prediction, as AvatarPoser/AGRoL-style position losses do.
     """
-    from . import features, skeleton
+    from ..body import features
+    from ..body import skeleton
     rest = skeleton.rest_joints("male").to(mean.device)
 
     def positions(x: Tensor) -> Tensor:
@@ -188,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default="mmd", help="a name from model.network.CONFIGS")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides, JSON values")
-    ap.add_argument("--data", default=None, help="dataset cache folder (python -m model.dataset)")
+    ap.add_argument("--data", default=None, help="dataset cache folder (python -m model.corpus.dataset)")
     ap.add_argument("--datasets", default="bandai2,bandai1", help="comma-separated: bandai2, bandai1 or both")
     ap.add_argument("--out", required=True, help="run folder")
     ap.add_argument("--init", default=None, metavar="WEIGHTS",
@@ -222,8 +225,8 @@ def main(argv: list[str] | None = None) -> int:
 
     if not args.data:
         ap.error("--data is required for training")
-    from .dataset import WindowSampler, read_splits
-    from .inference import resolve_device
+    from ..corpus.dataset import WindowSampler, read_splits
+    from ..nn.inference import resolve_device
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -238,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
     ckpt_path = out / "checkpoint.safetensors"
     init = None
     if args.init and not ckpt_path.exists():
-        from .weights import load_weights
+        from ..nn.weights import load_weights
         init = load_weights(args.init)
         cfg = init.config
     else:
@@ -366,7 +369,7 @@ def pick_final_weights(model, ema: EMA, diffusion: Diffusion, metric_batches, me
 
 def export_checkpoint(run_dir: str | Path, target: str | Path) -> Path:
     """Export a run's latest checkpoint (e.g. while it is still training): raw or EMA, by validation MPJPE."""
-    from .dataset import read_splits
+    from ..corpus.dataset import read_splits
     run_dir = Path(run_dir)
     info = json.loads((run_dir / "config.json").read_text())
     cfg = ModelConfig.from_dict(info["config"])
@@ -384,7 +387,7 @@ def export_checkpoint(run_dir: str | Path, target: str | Path) -> Path:
 
 def metric_windows(data, stems, window: int, n: int) -> list[tuple[Tensor, Tensor]]:
     """The fixed validation windows of validation MPJPE (seed 7, batches of 32)."""
-    from .dataset import WindowSampler
+    from ..corpus.dataset import WindowSampler
     mval = WindowSampler(data, stems, window=window, batch=32, seed=7, augment=False)
     return [mval.sample() for _ in range(max(1, n // 32))]
 

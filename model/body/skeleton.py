@@ -12,6 +12,7 @@ from functools import lru_cache
 from pathlib import Path
 
 import torch
+from ..paths import DATA_DIR, PACKAGE_DIR
 
 Tensor = torch.Tensor
 
@@ -38,8 +39,7 @@ def rest_joints_file() -> Path:
     """
     env = os.environ.get("MMD_SMPL_REST_JOINTS")
     candidates = [Path(env)] if env else []
-    here = Path(__file__).resolve().parent
-    candidates += [here / "data" / _FILE_NAME, here.parent.parent / "shared" / "data" / _FILE_NAME]
+    candidates += [DATA_DIR / _FILE_NAME, PACKAGE_DIR.parent.parent / "shared" / "data" / _FILE_NAME]
     for c in candidates:
         if c.is_file():
             return c

@@ -15,7 +15,8 @@ from typing import Callable
 
 import torch
 
-from . import features, skeleton
+from ..body import features
+from ..body import skeleton
 from .diffusion import Diffusion
 from .network import ModelConfig, build_denoiser, named_config
 from .weights import DEFAULT_WEIGHTS, Checkpoint, load_weights

@@ -20,17 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .motion_io import MotionFormatError
-from .rotations_np import euler_to_matrix, matrix_to_euler  # re-exported: model.bvh.euler_to_matrix etc.
+from ..errors import BVHError
+from ..geom.rotations_np import euler_to_matrix, matrix_to_euler  # re-exported: model.bvh.euler_to_matrix etc.
 
 _AXES = "XYZ"
 _CHANNEL_NAMES = {
     f"{a}{kind}".lower(): (a, kind) for a in _AXES for kind in ("position", "rotation")
 }
-
-
-class BVHError(MotionFormatError):
-    """A BVH file that cannot be read; the message names the file and line."""
 
 
 @dataclass

@@ -14,18 +14,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import skeleton
-from .motion import Motion
-from .motion_io import MotionFormatError
-from .rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from ..body import skeleton
+from ..body.motion import Motion
+from ..errors import AmassFormatError
+from ..geom.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
 POSE_WIDTHS = {72: "smpl", 156: "smplh", 165: "smplx"}
 BODY_VALUES = skeleton.NUM_JOINTS * 3  # 66
 FPS_KEYS = ("mocap_framerate", "mocap_frame_rate")
-
-
-class AmassFormatError(MotionFormatError):
-    """An AMASS file that cannot be read (names the file and the field)."""
 
 
 def _scalar_str(value: np.ndarray, path: Path, key: str) -> str:

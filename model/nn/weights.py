@@ -14,10 +14,11 @@ import torch
 from safetensors.torch import load_file, safe_open, save_file
 
 from .network import ModelConfig, build_denoiser
+from ..paths import ASSETS_DIR
 
 Tensor = torch.Tensor
 
-DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "assets" / "mmd_weights.safetensors"
+DEFAULT_WEIGHTS = ASSETS_DIR / "mmd_weights.safetensors"
 LICENCE_NOTE = (
     "Trained on the Bandai Namco Research Motion Dataset 2 (Bandai Namco Research Inc., CC BY-NC 4.0, "
     "https://github.com/BandaiNamcoResearchInc/Bandai-Namco-Research-Motiondataset). "

@@ -69,10 +69,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import skeleton
+from ..body import skeleton
 from .bvh import BVH, forward_kinematics, read_bvh, rest_positions
-from .motion import Motion
-from .motion_io import MotionFormatError
+from ..body.motion import Motion
+from ..errors import JointMapError, MotionFormatError
 
 SMPL = skeleton.JOINT_NAMES
 J = {n: i for i, n in enumerate(SMPL)}
@@ -111,10 +111,6 @@ BONE_SETS = {
     "neck": ((12, 15),),
 }
 ACCEPTANCE_SETS = ("thighs", "shins", "upper_arms", "forearms", "spine", "neck")
-
-
-class JointMapError(MotionFormatError):
-    """A joint map that does not fit the skeleton (names the map and the joints)."""
 
 
 # ----------------------------------------------------------------------------------------------

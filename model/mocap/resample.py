@@ -10,8 +10,8 @@ from dataclasses import replace
 
 import torch
 
-from .motion import Motion
-from .rotations import matrix_to_quaternion, quaternion_slerp, quaternion_to_matrix
+from ..body.motion import Motion
+from ..geom.rotations import matrix_to_quaternion, quaternion_slerp, quaternion_to_matrix
 
 Tensor = torch.Tensor
 _EPS = 1e-9  # seconds: an output time this close past the last input still counts as inside

@@ -50,10 +50,13 @@ from typing import Any
 
 import torch
 
-from . import features, scan, scan_cpu
-from .network import MambaLayer, ModelConfig, build_denoiser, count_parameters, named_config
+from ..body import features
+from ..nn.ops import scan
+from ..nn.ops import scan_cpu
+from ..nn.network import MambaLayer, ModelConfig, build_denoiser, count_parameters, named_config
+from ..paths import PACKAGE_DIR
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = PACKAGE_DIR.parent
 BUNDLED_JSON = ROOT / "assets" / "mmd_weights.json"
 SECTIONS = ("scan", "model", "agrol", "peak", "e2e", "memory")
 RESULT_TAG = "MMD_BENCH_RESULT "
@@ -234,7 +237,6 @@ def _fused_row(shp: dict[str, Any], batch: int, base: list[torch.Tensor], ref_fw
     return dict(shp, batch=batch, path="kernel_fused_inference", fwd_ms=tf.median_ms, fwd_cpu_ms=tf.cpu_ms,
                 fwd_bwd_ms=None, fwd_bwd_cpu_ms=None, repeats=tf.repeats, fwd_speedup=ref_fwd / tf.median_ms,
                 fwd_bwd_speedup=None)
-    return rows
 
 
 # ----------------------------------------------------------------------------------------------- model
@@ -275,7 +277,7 @@ def bundled_config() -> tuple[str, ModelConfig, str, Path | None]:
 
 
 def _reconstructor(cfg: ModelConfig, device: str, weights: Path | None = None):
-    from .inference import Reconstructor
+    from ..nn.inference import Reconstructor
 
     if weights is not None and weights.is_file():
         return Reconstructor(weights, device=device)
@@ -346,7 +348,7 @@ def bf16_error(cfg: ModelConfig, device: str, steps: int, weights: Path | None =
     sparse = torch.randn(frames, features.SPARSE_DIM, generator=torch.Generator().manual_seed(3)) * 0.1
     if SAMPLE_RECORDING.is_file():
         with contextlib.suppress(Exception):
-            from .tracking import load_tracking
+            from ..tracking.recording import load_tracking
 
             sparse = load_tracking(SAMPLE_RECORDING).to_sparse()[:frames]
             source = SAMPLE_RECORDING.name
@@ -370,7 +372,7 @@ def bf16_error(cfg: ModelConfig, device: str, steps: int, weights: Path | None =
 @contextlib.contextmanager
 def _plain_torch() -> Iterator[None]:
     """Plain-torch MambaLayer forward (every matmul/conv visible to FlopCounterMode)."""
-    from . import network
+    from ..nn import network
 
     ctx = getattr(network, "fused_inference", None)
     with ctx(False) if ctx is not None else contextlib.nullcontext():
@@ -475,8 +477,8 @@ def synthetic_tracking(seconds: float, fps: float = 60.0):
     """A smooth, deterministic head + wrists recording (joint poses, Blender world) as model.tracking.Tracking."""
     import numpy as np
 
-    from .tracking import Tracking
-    from .tracking_formats import axis_rotation
+    from ..tracking.recording import Tracking
+    from ..tracking.formats import axis_rotation
 
     n = int(round(seconds * fps)) + 1
     t = np.arange(n) / fps
@@ -511,7 +513,7 @@ def e2e_worker(params: dict[str, Any]) -> dict[str, Any]:
             return {"status": "skipped", "message": f"mmd_blender is not ready: missing {', '.join(missing)}"}
     except Exception as ex:
         return {"status": "skipped", "message": f"mmd_blender/bpy not importable: {type(ex).__name__}: {ex}"}
-    from .tracking import write_tracking
+    from ..tracking.recording import write_tracking
 
     stages: dict[str, float] = {"import_bpy_and_addon": time.perf_counter() - t0}
     with tempfile.TemporaryDirectory(prefix="mmd-bench-") as tmp:

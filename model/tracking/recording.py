@@ -55,9 +55,10 @@ from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import numpy as np
 
-from . import tracking_formats as tf
-from .rotations_np import axis_rotation, matrix_to_quat, quat_slerp, quat_to_matrix
-from .tracking_formats import DEVICES, RawDevice, RawRecording, TrackingFormatError
+from . import formats as tf
+from ..geom.rotations_np import axis_rotation, matrix_to_quat, quat_slerp, quat_to_matrix
+from ..errors import OptionError, TrackingFormatError
+from .formats import DEVICES, RawDevice, RawRecording
 
 if TYPE_CHECKING:  # pragma: no cover
     import torch
@@ -88,7 +89,7 @@ def convention_basis(convention: str) -> tuple[np.ndarray, np.ndarray]:
         return _UNITY_TO_BLENDER, _UNITY_TO_BLENDER.T
     if convention == "blender_xr":
         return eye, _OPENXR_TO_BLENDER.T
-    raise ValueError(f"convention must be one of {CONVENTIONS} or 'auto', got {convention!r}")
+    raise OptionError(f"convention must be one of {CONVENTIONS} or 'auto', got {convention!r}")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -109,7 +110,7 @@ class Offsets:
         for d in DEVICES:
             m = np.asarray(getattr(self, d), dtype=np.float64)
             if m.shape != (4, 4):
-                raise ValueError(f"offset {d} must be a 4x4 matrix, got shape {m.shape}")
+                raise OptionError(f"offset {d} must be a 4x4 matrix, got shape {m.shape}")
             setattr(self, d, m)
 
     def to_dict(self) -> dict[str, Any]:
@@ -177,7 +178,7 @@ def offset_preset(name: str) -> Offsets:
     if name in ("index", "vive"):
         return Offsets(_transform(_HEAD_AXES, _HEAD_T), _hand_offset("left", 0.0, 0.12, 0.04, 0.02),
                        _hand_offset("right", 0.0, 0.12, 0.04, 0.02), name="index")
-    raise ValueError(f"offsets must be one of {tuple(OFFSET_PRESETS)}, an Offsets or a dict, got {name!r}")
+    raise OptionError(f"offsets must be one of {tuple(OFFSET_PRESETS)}, an Offsets or a dict, got {name!r}")
 
 
 def _as_offsets(offsets: str | Offsets | Mapping[str, Any]) -> Offsets:
@@ -222,10 +223,10 @@ class Tracking:
         for d in DEVICES:
             m = np.asarray(getattr(self, d), dtype=np.float64)
             if m.shape != (n, 4, 4):
-                raise ValueError(f"{self.source or 'tracking'}: {d} must be ({n}, 4, 4), got {m.shape}")
+                raise TrackingFormatError(f"{self.source or 'tracking'}: {d} must be ({n}, 4, 4), got {m.shape}")
             setattr(self, d, m)
         if self.fps <= 0:
-            raise ValueError(f"{self.source or 'tracking'}: fps must be positive, got {self.fps}")
+            raise TrackingFormatError(f"{self.source or 'tracking'}: fps must be positive, got {self.fps}")
 
     @property
     def num_frames(self) -> int:
@@ -239,7 +240,7 @@ class Tracking:
         """(N, 54) MMD/AGRoL sparse input via model.features.sparse_from_globals (imports torch)."""
         import torch
 
-        from .features import sparse_from_globals
+        from ..body.features import sparse_from_globals
 
         mats = np.stack([self.head, self.left, self.right], axis=1)  # (N, 3, 4, 4)
         g_rot = torch.from_numpy(np.ascontiguousarray(mats[:, :, :3, :3]))
@@ -316,7 +317,7 @@ def _clean_device(path: str, name: str, dev: RawDevice, tscale: float, warnings:
         ok &= ~zeroed
     nbad = int((~ok).sum())
     if not ok.any():
-        raise tf._err(path, f"no valid samples for {name} (all {len(t)} are missing, NaN or flagged invalid)")
+        raise TrackingFormatError(path=path, message=f"no valid samples for {name} (all {len(t)} are missing, NaN or flagged invalid)")
     if nbad:
         warnings.append(f"{name}: {nbad} of {len(t)} samples missing/NaN/invalid")
     idx = np.nonzero(ok)[0]
@@ -344,7 +345,7 @@ def _clean_device(path: str, name: str, dev: RawDevice, tscale: float, warnings:
         keep = ~same  # the repeats are stale copies: only the first of a run is a measurement
         idx, p, q = idx[keep], p[keep], q[keep]
     if len(idx) < 2:
-        raise tf._err(path, f"fewer than 2 valid samples for {name} (found {len(idx)})")
+        raise TrackingFormatError(path=path, message=f"fewer than 2 valid samples for {name} (found {len(idx)})")
     return _Clean(t[idx], p, q, dev.lines[idx])
 
 
@@ -496,7 +497,7 @@ def _assemble(path: str, cleaned: dict[str, _Clean], convention: str, scale: flo
     t0 = max(joint[d][0][0] for d in DEVICES)
     t1 = min(joint[d][0][-1] for d in DEVICES)
     if t1 <= t0:
-        raise tf._err(path, "the three devices are never tracked at the same time "
+        raise TrackingFormatError(path=path, message="the three devices are never tracked at the same time "
                       f"(head {joint['head'][0][0]:.3f}-{joint['head'][0][-1]:.3f} s, "
                       f"left {joint['left'][0][0]:.3f}-{joint['left'][0][-1]:.3f} s, "
                       f"right {joint['right'][0][0]:.3f}-{joint['right'][0][-1]:.3f} s)")
@@ -525,7 +526,7 @@ def _assemble(path: str, cleaned: dict[str, _Clean], convention: str, scale: flo
                             f"{t[-1] + file_t0:.3f} s); the result ends there")
     n = int(math.floor((t1 - t0) * fps + 1e-3)) + 1
     if n < 2:
-        raise tf._err(path, f"fewer than 2 frames at {fps:g} fps in the {t1 - t0:.4f} s where all devices are tracked")
+        raise TrackingFormatError(path=path, message=f"fewer than 2 frames at {fps:g} fps in the {t1 - t0:.4f} s where all devices are tracked")
     grid = t0 + np.arange(n) / fps
     mats = {}
     for d in DEVICES:
@@ -563,20 +564,20 @@ def _sniff_format(path: Path) -> str:
 def _read_raw(path: str, fmt: str, mapping: Mapping[str, Any] | None, quat_order: str) -> RawRecording:
     p = Path(path)
     if not p.is_file():
-        raise tf._err(path, "file not found")
+        raise TrackingFormatError(path=path, message="file not found")
     if p.stat().st_size == 0:
-        raise tf._err(path, "file is empty")
+        raise TrackingFormatError(path=path, message="file is empty")
     if fmt == "auto":
         fmt = _sniff_format(p)
     if mapping and fmt not in ("csv", "tsv", "csv_long"):
-        raise ValueError(f"{path}: mapping= applies to CSV/TSV files only (this is {fmt})")
+        raise OptionError(f"{path}: mapping= applies to CSV/TSV files only (this is {fmt})")
     if fmt in ("csv", "tsv", "csv_long"):
         return tf.read_csv(path, mapping)
     if fmt in ("jsonl", "json", "jsonl_openvr"):
         return tf.read_jsonl(path, quat_order)
     if fmt == "bvh":
         return tf.read_bvh(path)
-    raise ValueError(f"fmt must be one of {FORMATS} or 'auto', got {fmt!r}")
+    raise OptionError(f"fmt must be one of {FORMATS} or 'auto', got {fmt!r}")
 
 
 def _from_raw(rec: RawRecording, *, convention: str, units: str, time_units: str, offsets: Any,
@@ -595,7 +596,7 @@ def _from_raw(rec: RawRecording, *, convention: str, units: str, time_units: str
     elif tu in TIME_UNITS:
         tscale = TIME_UNITS[tu]
     else:
-        raise ValueError(f"time_units must be one of {tuple(TIME_UNITS) + ('frames', 'auto')}, got {tu!r}")
+        raise OptionError(f"time_units must be one of {tuple(TIME_UNITS) + ('frames', 'auto')}, got {tu!r}")
     info["time_units"], info["time_units_how"] = tu, how
     # scene objects may legitimately hold still; a logger repeating a pose exactly has lost tracking
     firsts = [float(np.nanmin(rec.devices[d].times)) for d in DEVICES if np.isfinite(rec.devices[d].times).any()]
@@ -612,7 +613,7 @@ def _from_raw(rec: RawRecording, *, convention: str, units: str, time_units: str
     else:
         how = "given"
     if units not in UNITS:
-        raise ValueError(f"units must be one of {tuple(UNITS)} or 'auto', got {units!r}")
+        raise OptionError(f"units must be one of {tuple(UNITS)} or 'auto', got {units!r}")
     info["units"], info["units_how"] = units, how
     scale = UNITS[units]
     if convention == "auto":
@@ -680,7 +681,7 @@ def tracking_from_matrices(times: Sequence[float] | np.ndarray, head: np.ndarray
     for d, m in zip(DEVICES, (head, left, right)):
         m = np.asarray(m, dtype=np.float64)
         if m.shape != (len(times), 4, 4):
-            raise ValueError(f"{source}: {d} must be ({len(times)}, 4, 4), got {m.shape}")
+            raise TrackingFormatError(f"{source}: {d} must be ({len(times)}, 4, 4), got {m.shape}")
         finite = np.isfinite(m).all(axis=(-1, -2))
         rot = np.tile(np.eye(3), (len(times), 1, 1))
         if finite.any():
@@ -710,9 +711,9 @@ def write_tracking(tracking: Tracking, path: str | Path, fmt: str = "csv", *, co
     """
     path = str(path)
     if fmt not in FORMATS:
-        raise ValueError(f"fmt must be one of {FORMATS}, got {fmt!r}")
+        raise OptionError(f"fmt must be one of {FORMATS}, got {fmt!r}")
     if units not in UNITS:
-        raise ValueError(f"units must be one of {tuple(UNITS)}, got {units!r}")
+        raise OptionError(f"units must be one of {tuple(UNITS)}, got {units!r}")
     tr = resample_tracking(tracking, rate_hz) if rate_hz else tracking
     off = _as_offsets(offsets)
     c, k = convention_basis(convention)
@@ -728,7 +729,7 @@ def write_tracking(tracking: Tracking, path: str | Path, fmt: str = "csv", *, co
     elif time_units in TIME_UNITS:
         t = t / TIME_UNITS[time_units]
     else:
-        raise ValueError(f"time_units must be one of {tuple(TIME_UNITS) + ('frames',)}, got {time_units!r}")
+        raise OptionError(f"time_units must be one of {tuple(TIME_UNITS) + ('frames',)}, got {time_units!r}")
     meta = {"convention": convention, "units": units, "time_units": time_units, "offsets": off.name,
             "rate_hz": f"{tr.fps:g}"}
     if time_units == "frames":
@@ -745,7 +746,7 @@ def write_tracking(tracking: Tracking, path: str | Path, fmt: str = "csv", *, co
         tf.write_jsonl(path, t, poses, style="openvr" if fmt == "jsonl_openvr" else "pose", meta=meta_or_none)
     else:
         if time_units != "s":
-            raise ValueError("BVH stores a frame time in seconds: use time_units='s'")
+            raise OptionError("BVH stores a frame time in seconds: use time_units='s'")
         tf.write_bvh(path, tr.fps, poses, units=units)
 
 
@@ -774,11 +775,11 @@ def calibrate_from_tpose(tracking_raw: Tracking, frame: int, *, rest_layout: np.
     puts them relative to the head, so the user's arm span is mapped onto SMPL's.
     """
     if not 0 <= frame < tracking_raw.num_frames:
-        raise ValueError(f"frame {frame} outside 0..{tracking_raw.num_frames - 1}")
+        raise OptionError(f"frame {frame} outside 0..{tracking_raw.num_frames - 1}")
     if rest_layout is None:
         import torch
 
-        from . import skeleton
+        from ..body import skeleton
 
         rest = skeleton.rest_joints("male", dtype=torch.float64).numpy()
         rest_layout = rest[list(skeleton.SPARSE_JOINTS)]
@@ -788,7 +789,7 @@ def calibrate_from_tpose(tracking_raw: Tracking, frame: int, *, rest_layout: np.
     fwd[2] = 0.0
     notes = []
     if np.linalg.norm(fwd) < 0.2:
-        raise ValueError(f"frame {frame}: the HMD's forward axis (+Y) points nearly straight up or down, so "
+        raise OptionError(f"frame {frame}: the HMD's forward axis (+Y) points nearly straight up or down, so "
                          "there is no heading; tracking_raw must hold device poses (loaded with offsets='none')")
     fwd /= np.linalg.norm(fwd)
     yaw = math.atan2(-fwd[0], fwd[1])  # heading angle of +Y rotated about Z

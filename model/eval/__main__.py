@@ -1,0 +1,4 @@
+"""python -m model.eval: the evaluation CLI (model.eval.evaluate)."""
+from .evaluate import main
+
+raise SystemExit(main())
