@@ -5,7 +5,7 @@
     python build.py test        setup, then run every test (hermetic temp folders)
     python build.py demo        setup, then convert the bundled VR recording to out/demo.blend + PNG
     python build.py extension   build the self-contained Blender extension zip into dist/
-    python build.py bench       setup, then run the benchmark (python -m model.bench)
+    python build.py bench       setup, then run the benchmarks (model.bench, then mmd_blender.dev.bench_blender)
 
 Only the standard library is used here, so this runs with any Python >= 3.11.
 """
@@ -86,19 +86,22 @@ def cmd_demo(args: list[str]) -> int:
     py = setup()
     with tempfile.TemporaryDirectory(prefix="mmd-demo-") as tmp:
         env = hermetic_env(Path(tmp))
-        return run([py, "-m", "mmd_blender.demo", *args], cwd=ROOT, env=env)
+        return run([py, "-m", "mmd_blender.dev.demo", *args], cwd=ROOT, env=env)
 
 
 def cmd_extension(args: list[str]) -> int:
     py = setup()
     with tempfile.TemporaryDirectory(prefix="mmd-ext-") as tmp:
-        return run([py, "-m", "mmd_blender.package", *args], cwd=ROOT, env=hermetic_env(Path(tmp)))
+        return run([py, "-m", "mmd_blender.dev.package", *args], cwd=ROOT, env=hermetic_env(Path(tmp)))
 
 
 def cmd_bench(args: list[str]) -> int:
     py = setup()
     with tempfile.TemporaryDirectory(prefix="mmd-bench-") as tmp:
-        return run([py, "-m", "model.bench", *args], cwd=ROOT, env=hermetic_env(Path(tmp)))
+        env = hermetic_env(Path(tmp))
+        rc = run([py, "-m", "model.bench", *args], cwd=ROOT, env=env)
+        # the end-to-end Blender stage (recording -> keyed armature) lives with the add-on
+        return rc or run([py, "-m", "mmd_blender.dev.bench_blender"], cwd=ROOT, env=env)
 
 
 COMMANDS = {

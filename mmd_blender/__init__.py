@@ -2,14 +2,18 @@
 
 The Blender layer is thin: operators, panels, properties and preferences live in their own modules;
 formats and math are in the ``model`` package (vendored inside the built extension). Nothing here runs
-at import time, so ``python -m mmd_blender.package`` works without bpy.
+at import time, so ``python -m mmd_blender.dev.package`` works without bpy.
 """
 from __future__ import annotations
 
-import importlib
-
-_MODULES = ("preferences", "properties", "ops_prefs", "ops_import", "ops_run", "ops_heatmap", "panels")
 _cli_handle = None
+
+
+def _modules() -> tuple:
+    """The modules that register classes, in registration order (imported here, not at package import)."""
+    from . import ops_heatmap, ops_import, ops_prefs, ops_run, panels, preferences, properties
+
+    return (preferences, properties, ops_prefs, ops_import, ops_run, ops_heatmap, panels)
 
 
 def register() -> None:
@@ -18,8 +22,8 @@ def register() -> None:
 
     from . import cli, preferences
 
-    for name in _MODULES:
-        importlib.import_module(f"{__package__}.{name}").register()
+    for module in _modules():
+        module.register()
     preferences.activate_paths()
     _cli_handle = bpy.utils.register_cli_command("mmd_convert", cli.main)
 
@@ -31,5 +35,5 @@ def unregister() -> None:
     if _cli_handle is not None:
         bpy.utils.unregister_cli_command(_cli_handle)
         _cli_handle = None
-    for name in reversed(_MODULES):
-        importlib.import_module(f"{__package__}.{name}").unregister()
+    for module in reversed(_modules()):
+        module.unregister()

@@ -21,6 +21,7 @@ import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from .model_api import model
 
 EXPORTS = ("blend", "fbx", "bvh", "npz")
 
@@ -77,7 +78,7 @@ def parse_exports(text: str) -> list[str]:
     fmts = [f.strip().lower().lstrip(".") for f in text.split(",") if f.strip()]
     bad = [f for f in fmts if f not in EXPORTS]
     if bad or not fmts:
-        raise ValueError(f"unknown export format(s) {', '.join(bad) or '(none)'}; choose from {', '.join(EXPORTS)}")
+        raise model.InputError(f"unknown export format(s) {', '.join(bad) or '(none)'}; choose from {', '.join(EXPORTS)}")
     return list(dict.fromkeys(fmts))
 
 
@@ -100,7 +101,7 @@ def main(argv: list[str]) -> int:
         deps.require_torch()
         fps = float(args.fps) if args.fps else pipeline.MODEL_FPS
         if fps <= 0:
-            raise ValueError(f"--fps must be positive, got {args.fps}")
+            raise model.InputError(f"--fps must be positive, got {args.fps}")
         rec = pipeline.reconstructor(args.weights, args.device)
     except Exception as ex:
         print(f"mmd_convert: error: {pipeline.error_line(ex)}", file=sys.stderr)
@@ -145,13 +146,13 @@ def _gt_options(args: argparse.Namespace) -> dict | None:
     if args.gt is None:
         return None
     if len(args.inputs) != 1 or Path(args.inputs[0]).is_dir():
-        raise ValueError("--gt compares one input with its ground truth; give exactly one input file")
+        raise model.InputError("--gt compares one input with its ground truth; give exactly one input file")
     if not args.heatmap_max > args.heatmap_min:
-        raise ValueError(f"--heatmap-max ({args.heatmap_max}) must be above --heatmap-min ({args.heatmap_min})")
+        raise model.InputError(f"--heatmap-max ({args.heatmap_max}) must be above --heatmap-min ({args.heatmap_min})")
     try:
         w, h = (int(v) for v in args.render_size.lower().split("x"))
     except ValueError:
-        raise ValueError(f"--render-size must be WxH, got {args.render_size!r}") from None
+        raise model.InputError(f"--render-size must be WxH, got {args.render_size!r}") from None
     return {"path": Path(args.gt), "min": args.heatmap_min, "max": args.heatmap_max, "colormap": args.colormap,
             "smpl_models": args.smpl_models, "wire": args.ghost_wire, "offset": args.ghost_offset,
             "size": (w, h), "render": not args.no_render}
@@ -172,7 +173,7 @@ def convert_one(path: Path, out_dir: Path, stem: str, rec, *, exports: list[str]
     """One input -> a fresh scene -> exported files; returns (output frames, written paths)."""
     import bpy
 
-    from . import deps, pipeline, rig, takes
+    from . import pipeline, rig, takes
 
     gt_motion = None
     if gt_options is not None and (_same_file(path, gt_options["path"]) or path.suffix.lower() == ".npz"):
@@ -196,7 +197,7 @@ def convert_one(path: Path, out_dir: Path, stem: str, rec, *, exports: list[str]
     for fmt in exports:
         target = out_dir / f"{stem}.{fmt}"
         if target.resolve() == path.resolve():
-            raise ValueError(f"exporting {fmt} into {out_dir} would overwrite the input; choose another -o")
+            raise model.InputError(f"exporting {fmt} into {out_dir} would overwrite the input; choose another -o")
         if fmt == "blend":
             bpy.ops.wm.save_as_mainfile(filepath=str(target), copy=True, check_existing=False)
         elif fmt == "fbx":
@@ -204,8 +205,8 @@ def convert_one(path: Path, out_dir: Path, stem: str, rec, *, exports: list[str]
         elif fmt == "bvh":
             _export_bvh(target, pipeline.resample_result(result, fps))
         elif fmt == "npz":
-            motion = pipeline.result_motion(pipeline.resample_result(result, fps))
-            deps.model_module("mocap.amass").write_amass(target, motion)
+            motion = pipeline.resample_result(result, fps)
+            model.write_amass(target, motion)
         written.append(str(target))
     if gt_options is not None and gt_options["render"]:
         from . import heatmap
@@ -277,10 +278,8 @@ def _export_fbx(target: Path, obj) -> None:
 
 
 def _export_bvh(target: Path, result) -> None:
-    from . import deps, pipeline
-
-    bvh = deps.model_module("convert").motion_to_bvh(result.local_rot, result.trans, result.fps)
-    deps.model_module("mocap.bvh").write_bvh(target, bvh)
+    bvh = model.motion_to_bvh(result.local_rot, result.trans, result.fps)
+    model.write_bvh(target, bvh)
 
 
 def _unique_stem(stem: str, used: set[str]) -> str:

@@ -26,16 +26,17 @@ class MissingTorch(RuntimeError):
     """PyTorch cannot be imported; the message says what to do."""
 
 
-def model_module(name: str = "") -> ModuleType:
-    """Import ``model`` (or ``model.<name>``) from the copy inside the extension, else the repository's."""
+def model_package() -> ModuleType:
+    """The ``model`` package: the copy inside the extension, else the repository's (development checkout).
+
+    Importing it is cheap (its public names load on first use); only mmd_blender.model_api calls this.
+    """
     if VENDORED:
-        base = f"{__package__}.model"
-    else:
-        base = "model"
-        repo = str(PACKAGE_DIR.parent)
-        if repo not in sys.path and (PACKAGE_DIR.parent / "model" / "__init__.py").is_file():
-            sys.path.append(repo)  # the checkout linked into Blender as an extension, for development
-    return importlib.import_module(f"{base}.{name}" if name else base)
+        return importlib.import_module(f"{__package__}.model")
+    repo = str(PACKAGE_DIR.parent)
+    if repo not in sys.path and (PACKAGE_DIR.parent / "model" / "__init__.py").is_file():
+        sys.path.append(repo)  # the checkout linked into Blender as an extension, for development
+    return importlib.import_module("model")
 
 
 def assets_dir() -> Path:
@@ -140,11 +141,3 @@ def pip_install_command(target: str | Path, *, variant: str = "CPU", python: str
 def ensurepip_command(python: str | None = None) -> list[str]:
     """Blender's Python may come without pip: this bootstraps it (no network needed)."""
     return [python or sys.executable, "-m", "ensurepip", "--upgrade"]
-
-
-def available_devices() -> list[str]:
-    """Devices torch can run on here (via model.nn.inference when importable); ["cpu"] as the floor."""
-    try:
-        return list(model_module("nn.inference").available_devices())
-    except Exception:
-        return ["cpu"]

@@ -8,8 +8,8 @@ from typing import Any
 import bpy
 import numpy as np
 
-from . import deps, rig
-from .pipeline import Result
+from . import rig
+from .model_api import model
 
 ROLE = "mmd_role"                 # "ground_truth" on a ghost, "reconstruction" on a compared result
 LINK = "mmd_ground_truth"         # on a reconstruction: its ghost armature (an ID pointer)
@@ -30,7 +30,7 @@ def add_ghost(scene: bpy.types.Scene, motion: Any, *, name: str, frame_start: fl
     compare against) when ``protocol_skeleton``, or the file's gender table.
     """
     gender = motion.gender if motion.gender in ("male", "female", "neutral") else "male"
-    res = Result(motion.local_rot, motion.trans, float(motion.fps), name)
+    res = model.Motion(motion.local_rot, motion.trans, float(motion.fps), source=name)
     obj, _action = rig.add_result(scene, res, name=name, frame_start=frame_start, proxy_mesh=proxy_mesh,
                                   gender="male" if protocol_skeleton and body is None else gender, body=body)
     obj[ROLE] = "ground_truth"
@@ -130,4 +130,4 @@ def _bone_colour(pb: bpy.types.PoseBone, srgb: tuple[float, float, float]) -> No
 
 
 def _linear(srgb: tuple[float, float, float]) -> tuple[float, ...]:
-    return tuple(float(v) for v in deps.model_module("eval.colormap").srgb_to_linear(np.asarray(srgb)))
+    return tuple(float(v) for v in model.colormap.srgb_to_linear(np.asarray(srgb)))

@@ -19,7 +19,8 @@ import bpy
 import numpy as np
 from bpy.app.handlers import persistent
 
-from . import anim, deps, ghost, rig, staging, takes
+from . import anim, ghost, rig, staging, takes
+from .model_api import model
 
 PROP = "mmd_heatmap"
 ATTR = "mmd_error"
@@ -46,17 +47,15 @@ _WEIGHTS: dict[int, tuple[int, np.ndarray]] = {}
 def attach(scene: bpy.types.Scene, recon: bpy.types.Object, gt: bpy.types.Object | None, evaluation: Any,
            frame_start: float, *, source: str = "") -> None:
     """Store a pipeline.Evaluation on a reconstruction armature and show it (mesh, bones, F-curves)."""
-    evaluate = deps.model_module("eval.evaluate")
-    hm = deps.model_module("eval.heatmap")
     errors = np.ascontiguousarray(evaluation.errors, dtype=np.float64)
-    summary = hm.summarise(errors, evaluation.fps)
+    summary = model.heatmap.summarise(errors, evaluation.fps)
     recon[PROP] = {
         "token": secrets.token_hex(8),
         "frames": int(errors.shape[0]),
         "fps": float(evaluation.fps),
         "frame_start": float(frame_start),
         "errors": errors.ravel(),
-        "metrics": json.dumps(evaluate.result_json(evaluation.metrics)),
+        "metrics": json.dumps(model.result_json(evaluation.metrics)),
         "summary": json.dumps(summary.to_dict()),
         "warnings": json.dumps(list(evaluation.warnings)),
         "source": source,
@@ -76,7 +75,6 @@ def attach(scene: bpy.types.Scene, recon: bpy.types.Object, gt: bpy.types.Object
 def _key_errors(scene: bpy.types.Scene, recon: bpy.types.Object, errors: np.ndarray, fps: float,
                 frame_start: float) -> None:
     """One F-curve per pose bone for its ``mmd_error_cm`` (keys at the model frames' scene times)."""
-    skeleton = deps.model_module("body.skeleton")
     for pb in recon.pose.bones:
         pb[ERROR_PROP] = 0.0
         ui = pb.id_properties_ui(ERROR_PROP)
@@ -85,7 +83,7 @@ def _key_errors(scene: bpy.types.Scene, recon: bpy.types.Object, errors: np.ndar
     for fc in [fc for fc in anim.action_fcurves(recon) if fc.data_path.endswith(f'["{ERROR_PROP}"]')]:
         owner.fcurves.remove(fc)
     frames = frame_start + np.arange(errors.shape[0]) / fps * takes.scene_fps(scene)
-    for j, name in enumerate(skeleton.JOINT_NAMES):
+    for j, name in enumerate(model.skeleton.JOINT_NAMES):
         anim.write_channels(owner, f'pose.bones["{name}"]["{ERROR_PROP}"]', frames, errors[:, j:j + 1], group=name)
 
 
@@ -150,13 +148,12 @@ def bodies(gt_motion: Any, smpl_folder: str = "") -> tuple[Any, Any, list[str]]:
     ground truth), else (None, None): the bundled body on each skeleton."""
     if not smpl_folder:
         return None, None, []
-    body_mesh = deps.model_module("body.mesh")
     betas = None if gt_motion.betas is None else gt_motion.betas.detach().cpu().double().numpy()
     gender = gt_motion.gender if gt_motion.gender in ("male", "female", "neutral") else "neutral"
     try:
-        return (body_mesh.smpl_body(smpl_folder, "male", None), body_mesh.smpl_body(smpl_folder, gender, betas), [])
+        return (model.smpl_body(smpl_folder, "male", None), model.smpl_body(smpl_folder, gender, betas), [])
     except (ImportError, OSError, ValueError, KeyError) as ex:
-        return None, None, [f"SMPL body not used ({deps.model_module('convert').one_line(ex)}); "
+        return None, None, [f"SMPL body not used ({model.one_line(ex)}); "
                             "showing the bundled body"]
 
 
@@ -203,7 +200,7 @@ def errors_of(obj: bpy.types.Object) -> tuple[np.ndarray, float, float]:
     """(errors (N, 22) cm, their fps, scene frame of index 0) of a heatmap armature."""
     e = _entry(obj)
     if e is None:
-        raise ValueError(f"{obj.name} has no heatmap")
+        raise model.InputError(f"{obj.name} has no heatmap")
     return e.errors, e.fps, e.frame_start
 
 
@@ -235,7 +232,7 @@ def _entry(obj: bpy.types.Object) -> _Entry | None:
     e = _ERRORS.get(key)
     if e is None or e.token != token:
         n = int(d["frames"])
-        errors = np.array(d["errors"], dtype=np.float64, copy=True).reshape(n, deps.model_module("body.skeleton").NUM_JOINTS)
+        errors = np.array(d["errors"], dtype=np.float64, copy=True).reshape(n, model.skeleton.NUM_JOINTS)
         e = _Entry(token, errors, float(d["fps"]), float(d["frame_start"]))
         _ERRORS[key] = e
     return e
@@ -243,15 +240,14 @@ def _entry(obj: bpy.types.Object) -> _Entry | None:
 
 def skin_weights(body: bpy.types.Object) -> np.ndarray:
     """(V, 22) weights read from the body's vertex groups (cached per mesh until its vertex count changes)."""
-    skeleton = deps.model_module("body.skeleton")
     mesh = body.data
     key = mesh.as_pointer()
     hit = _WEIGHTS.get(key)
     if hit is not None and hit[0] == len(mesh.vertices):
         return hit[1]
-    col = {vg.index: skeleton.JOINT_NAMES.index(vg.name) for vg in body.vertex_groups
-           if vg.name in skeleton.JOINT_NAMES}
-    w = np.zeros((len(mesh.vertices), skeleton.NUM_JOINTS))
+    col = {vg.index: model.skeleton.JOINT_NAMES.index(vg.name) for vg in body.vertex_groups
+           if vg.name in model.skeleton.JOINT_NAMES}
+    w = np.zeros((len(mesh.vertices), model.skeleton.NUM_JOINTS))
     for v in mesh.vertices:
         for g in v.groups:
             j = col.get(g.group)
@@ -283,7 +279,7 @@ def frame_errors(obj: bpy.types.Object, scene: bpy.types.Scene, frame: float | N
     if frame is None:
         frame = scene.frame_current + scene.frame_subframe
     index = (frame - e.frame_start) / takes.scene_fps(scene) * e.fps
-    return deps.model_module("eval.heatmap").errors_at(e.errors, index)
+    return model.heatmap.errors_at(e.errors, index)
 
 
 def update_object(scene: bpy.types.Scene, obj: bpy.types.Object, frame: float | None = None) -> None:
@@ -292,15 +288,13 @@ def update_object(scene: bpy.types.Scene, obj: bpy.types.Object, frame: float | 
     if errors is None:
         return
     lo, hi, name, bones = settings(scene)
-    hm = deps.model_module("eval.heatmap")
     body = rig.body_of(obj)
     if body is not None and body.data.color_attributes.get(ATTR) is not None:
-        cols = hm.vertex_colours(skin_weights(body), errors, lo, hi, name)
+        cols = model.heatmap.vertex_colours(skin_weights(body), errors, lo, hi, name)
         mesh = body.data
         mesh.color_attributes[ATTR].data.foreach_set("color", cols.ravel())
         mesh.update_tag()
-    cmap = deps.model_module("eval.colormap")
-    srgb = cmap.apply(errors, lo, hi, name)
+    srgb = model.colormap.apply(errors, lo, hi, name)
     for j, pb in enumerate(ordered_bones(obj)):
         if bones:
             c = tuple(float(v) for v in srgb[j])
@@ -313,7 +307,7 @@ def update_object(scene: bpy.types.Scene, obj: bpy.types.Object, frame: float | 
 
 
 def ordered_bones(obj: bpy.types.Object) -> list[bpy.types.PoseBone]:
-    names = deps.model_module("body.skeleton").JOINT_NAMES
+    names = model.skeleton.JOINT_NAMES
     return [obj.pose.bones[n] for n in names]
 
 
@@ -378,16 +372,15 @@ _HANDLERS = ((bpy.app.handlers.frame_change_pre, _on_frame_change), (bpy.app.han
 def export_csv(obj: bpy.types.Object, scene: bpy.types.Scene, path: str | Path) -> Path:
     """Per-frame per-joint errors (model rate) with each frame's scene frame and time."""
     errors, fps, start = errors_of(obj)
-    return deps.model_module("eval.heatmap").write_errors_csv(path, errors, fps, start, takes.scene_fps(scene))
+    return model.heatmap.write_errors_csv(path, errors, fps, start, takes.scene_fps(scene))
 
 
 def export_json(obj: bpy.types.Object, path: str | Path) -> Path:
     """The summary: the take's metrics (model.eval.evaluate's keys), worst joints and frames, provenance."""
-    hm = deps.model_module("eval.heatmap")
     errors, fps, _start = errors_of(obj)
     metrics = {k: (math.nan if v is None else v) for k, v in metrics_of(obj).items()}
     gt = ghost.ghost_of(obj)
-    return hm.write_summary_json(path, metrics, hm.summarise(errors, fps), reconstruction=obj.name,
+    return model.heatmap.write_summary_json(path, metrics, model.heatmap.summarise(errors, fps), reconstruction=obj.name,
                                  ground_truth=gt.get("mmd_source", gt.name) if gt is not None else "",
                                  source=str(obj[PROP].get("source", "")), warnings=warnings_of(obj))
 
@@ -412,7 +405,6 @@ def stage_render(scene: bpy.types.Scene, joints: np.ndarray, *, legend: bool = T
 def add_legend(scene: bpy.types.Scene, cam: bpy.types.Object, steps: int = 48) -> bpy.types.Object:
     """A colour bar with its values, fixed to the camera's lower left (rendered with the scene)."""
     lo, hi, name, _bones = settings(scene)
-    cmap = deps.model_module("eval.colormap")
     coll = takes.new_collection(scene, "MMD legend")
     depth, w, h = 1.0, 0.34, 0.022
     x0, y0 = -0.31, -0.16  # in the camera's view plane at `depth` (50 mm lens: half width 0.36)
@@ -427,14 +419,14 @@ def add_legend(scene: bpy.types.Scene, cam: bpy.types.Object, steps: int = 48) -
     mesh.from_pydata(verts, [], faces)
     vals = np.repeat(np.linspace(lo, hi, steps + 1), 2)
     lin = np.ones((len(verts), 4), dtype=np.float32)
-    lin[:, :3] = cmap.srgb_to_linear(cmap.apply(vals, lo, hi, name))
+    lin[:, :3] = model.colormap.srgb_to_linear(model.colormap.apply(vals, lo, hi, name))
     attr = mesh.color_attributes.new("legend", "FLOAT_COLOR", "POINT")
     attr.data.foreach_set("color", lin.ravel())
     mesh.color_attributes.active_color = attr
     bar = bpy.data.objects.new("MMD legend bar", mesh)
     coll.objects.link(bar)
     bar.parent = cam
-    for value, _c in cmap.legend(lo, hi, 4, name):
+    for value, _c in model.colormap.legend(lo, hi, 4, name):
         label = f"{value:g}" + (" cm" if value == hi else "")
         curve = bpy.data.curves.new(f"MMD legend {label}", "FONT")
         curve.body = label

@@ -11,6 +11,7 @@ from . import ghost, heatmap, pipeline, preferences, rig, takes
 from .ops_import import report_error
 from .ops_run import MMD_OT_run, _action_name
 from .properties import RUN_DEVICE_ITEMS
+from .model_api import model
 
 GT_GLOB = "*.npz;*.bvh"
 
@@ -28,11 +29,11 @@ def _motion_of(obj: bpy.types.Object) -> object:
 
     stored = rig.stored_motion(obj)
     if stored is None:
-        raise ValueError(f"{obj.name} keeps no motion to score (made by an older version: run MMD again)")
+        raise model.InputError(f"{obj.name} keeps no motion to score (made by an older version: run MMD again)")
     res, _start = stored
     torch = deps.require_torch()
     betas = torch.tensor(list(obj["mmd_betas"]), dtype=torch.float32) if "mmd_betas" in obj.keys() else None
-    return deps.model_module("body.motion").Motion(res.local_rot, res.trans, res.fps,
+    return model.Motion(res.local_rot, res.trans, res.fps,
                                               gender=str(obj.get("mmd_file_gender", "male")), betas=betas,
                                               source=str(obj.get("mmd_source", obj.name)))
 
@@ -117,7 +118,7 @@ class MMD_OT_run_compare(bpy.types.Operator):
         self._coll = coll
         self._ghost = _take_ghost(context.scene, coll)
         if self._ghost is None:
-            raise ValueError(f"{coll.name} has no ground-truth ghost to compare with (use Benchmark Ground Truth)")
+            raise model.InputError(f"{coll.name} has no ground-truth ghost to compare with (use Benchmark Ground Truth)")
         # the ghost keeps the ground truth exactly: the model gets model.eval.evaluate's protocol input
         self._take.ground_truth = _motion_of(self._ghost)
         return job
@@ -126,7 +127,7 @@ class MMD_OT_run_compare(bpy.types.Operator):
         if job.error is not None or job.cancel_event.is_set():
             return MMD_OT_run._finish(self, context, job)
         scene = context.scene
-        result: pipeline.Result = job.result
+        result = job.result
         try:
             start = takes.frame_start_of(self._coll)
             evaluation = pipeline.evaluate_result(result, self._take.ground_truth)
@@ -181,7 +182,7 @@ class MMD_OT_import_ground_truth(bpy.types.Operator, ImportHelper):
             made.append(g.users_collection[0])
             if recon is not None:
                 if stored is None:
-                    raise ValueError(f"{recon.name} keeps no motion to score (made by an older version)")
+                    raise model.InputError(f"{recon.name} keeps no motion to score (made by an older version)")
                 evaluation = pipeline.evaluate_result(stored[0], motion)
                 heatmap.attach(scene, recon, g, evaluation, start, source=str(self.filepath))
                 heatmap.show_in_viewports(context)
@@ -205,7 +206,7 @@ def _target_reconstruction(context: bpy.types.Context, name: str) -> bpy.types.O
     if name:
         obj = scene.objects.get(name)
         if obj is None or obj.type != "ARMATURE":
-            raise ValueError(f"no armature named {name!r}")
+            raise model.InputError(f"no armature named {name!r}")
         return obj
     obj = context.active_object
     for cand in (obj, getattr(obj, "parent", None)):
@@ -232,21 +233,21 @@ class MMD_OT_compare(bpy.types.Operator):
         try:
             recon = _target_reconstruction(context, self.reconstruction)
             if recon is None:
-                raise ValueError("select the reconstruction armature to score")
+                raise model.InputError("select the reconstruction armature to score")
             if self.ground_truth:
                 gt = scene.objects.get(self.ground_truth)
                 if gt is None or gt.get(ghost.ROLE) != "ground_truth":
-                    raise ValueError(f"no ground-truth armature named {self.ground_truth!r}")
+                    raise model.InputError(f"no ground-truth armature named {self.ground_truth!r}")
             else:
                 gt = ghost.ghost_of(recon)
                 if gt is None:
                     found = ghost.ghosts(scene)
                     if len(found) != 1:
-                        raise ValueError("pick the ground truth to compare with")
+                        raise model.InputError("pick the ground truth to compare with")
                     gt = found[0]
             stored = rig.stored_motion(recon)
             if stored is None:
-                raise ValueError(f"{recon.name} keeps no motion to score")
+                raise model.InputError(f"{recon.name} keeps no motion to score")
             evaluation = pipeline.evaluate_result(stored[0], _motion_of(gt))
             heatmap.attach(scene, recon, gt, evaluation, stored[1], source=str(gt.get("mmd_source", "")))
             heatmap.show_in_viewports(context)

@@ -9,6 +9,7 @@ import bpy
 import numpy as np
 from bpy_extras.io_utils import ImportHelper
 
+from .model_api import model
 from . import pipeline, rig, takes
 
 # Values are model.tracking.recording's (lower-cased); tests check they stay in its CONVENTIONS / UNITS / presets.
@@ -108,7 +109,7 @@ class MMD_OT_import_objects(bpy.types.Operator):
                 name = getattr(self, prop)
                 obj = scene.objects.get(name) if name else None
                 if obj is None:
-                    raise ValueError(f"pick the {prop} object (got {name!r})" if name else f"pick the {prop} object")
+                    raise model.InputError(f"pick the {prop} object (got {name!r})" if name else f"pick the {prop} object")
                 objs.append(obj)
             times, mats = sample_world_matrices(context, objs)
             take = pipeline.take_from_matrices(times, mats[:, 0], mats[:, 1], mats[:, 2], name=objs[0].name,
@@ -133,7 +134,7 @@ def sample_world_matrices(context: bpy.types.Context, objects: list[bpy.types.Ob
     scene_fps = takes.scene_fps(scene)
     span = (scene.frame_end - scene.frame_start) / scene_fps
     if span <= 0:
-        raise ValueError("the scene frame range must span more than one frame")
+        raise model.InputError("the scene frame range must span more than one frame")
     n = int(math.floor(span * fps + 1e-6)) + 1
     times = np.arange(n) / fps
     mats = np.empty((n, len(objects), 4, 4))
@@ -170,7 +171,7 @@ class MMD_OT_calibrate_tpose(bpy.types.Operator):
         coll = scene.mmd.take
         try:
             if not takes.is_take(coll):
-                raise ValueError("no tracking take: import a tracking file first")
+                raise model.InputError("no tracking take: import a tracking file first")
             take = takes.load(coll)
             frame = scene.frame_current if self.frame < 0 else self.frame
             index = round((frame - takes.frame_start_of(coll)) / takes.scene_fps(scene) * take.fps)
@@ -201,7 +202,7 @@ class MMD_OT_import_amass(bpy.types.Operator, ImportHelper):
             made.append(_finish_import(context, take))
             if self.show_ground_truth:
                 gt = take.ground_truth
-                res = pipeline.Result(gt.local_rot, gt.trans, float(gt.fps), take.name)
+                res = model.Motion(gt.local_rot, gt.trans, float(gt.fps), source=take.name)
                 rig.add_result(scene, res, name=f"{take.name} ground truth", proxy_mesh=scene.mmd.proxy_mesh,
                                gender=gt.gender if gt.gender in ("male", "female", "neutral") else "male")
         except Exception as ex:

@@ -10,6 +10,7 @@ from pathlib import Path
 import bpy
 
 from . import deps, preferences
+from . import model_api
 
 
 def install_commands(target: Path, variant: str, python: str | None = None) -> list[list[str]]:
@@ -130,7 +131,7 @@ class MMD_OT_check_torch(bpy.types.Operator):
             self.report({"ERROR"}, str(ex))
             return {"CANCELLED"}
         self.report({"INFO"}, f"PyTorch {torch.__version__} ({sys.version.split()[0]}): "
-                              f"devices {', '.join(deps.available_devices())}")
+                              f"devices {', '.join(model_api.available_devices())}")
         return {"FINISHED"}
 
 

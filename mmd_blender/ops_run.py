@@ -11,6 +11,7 @@ from pathlib import Path
 
 import bpy
 
+from .model_api import model
 from . import deps, jobs, pipeline, preferences, rig, takes
 from .ops_import import report_error
 from .properties import RUN_DEVICE_ITEMS
@@ -54,13 +55,14 @@ class MMD_OT_run(bpy.types.Operator):
         scene = context.scene
         coll = bpy.data.collections.get(self.take) if self.take else scene.mmd.take
         if self.take and coll is None:
-            raise ValueError(f"no collection named {self.take!r}")
+            raise model.InputError(f"no collection named {self.take!r}")
         if not takes.is_take(coll):
-            raise ValueError("no tracking take: import a tracking file (or objects) first")
+            raise model.InputError("no tracking take: import a tracking file (or objects) first")
         take = takes.load(coll)
         prefs = preferences.settings(context)
         device = prefs.device if self.device == "PREFS" else self.device
-        pipeline.resolve_device(device)
+        deps.require_torch()
+        model.resolve_device(device)
         steps = self.steps or None
         overlap = None if self.overlap < 0 else self.overlap
         seed = self.seed
@@ -84,7 +86,7 @@ class MMD_OT_run(bpy.types.Operator):
         if job.cancel_event.is_set():
             self.report({"WARNING"}, "MMD cancelled: nothing was written")
             return {"CANCELLED"}
-        result: pipeline.Result = job.result
+        result = job.result
         scene = context.scene
         try:
             name = _action_name(self._take)

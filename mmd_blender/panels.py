@@ -5,6 +5,7 @@ import bpy
 
 from . import deps, ghost, heatmap, takes
 from .properties import LEGEND_STEPS
+from .model_api import model
 
 # What the metrics box lists, in model.eval.evaluate's table order (labels: model.eval.metrics.TABLE_HEADERS).
 PANEL_METRICS = ("mpjre", "mpjpe", "mpjve", "hand_pe", "upper_pe", "lower_pe", "root_pe", "jitter")
@@ -60,7 +61,7 @@ class MMD_PT_main(_Sidebar, bpy.types.Panel):
 
 def metric_rows(metrics: dict) -> list[tuple[str, str]]:
     """(label, value) lines of the metrics box, formatted as model.eval.evaluate's table (2 decimals)."""
-    headers = deps.model_module("eval.metrics").TABLE_HEADERS
+    headers = model.TABLE_HEADERS
     rows = []
     for k in PANEL_METRICS:
         v = metrics.get(k)

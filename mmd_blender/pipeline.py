@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from . import deps
+from .model_api import model
 
 TRACKING_SUFFIXES = (".csv", ".tsv", ".txt", ".jsonl", ".json", ".bvh")
 MOTION_SUFFIXES = (".npz",)
@@ -55,20 +56,9 @@ class Take:
         """
         torch = deps.require_torch()
         if self.ground_truth is not None and self.ground_truth.num_frames == self.num_frames:
-            return deps.model_module("eval.evaluate").sparse_input(self.ground_truth)
-        features = deps.model_module("body.features")
+            return model.sparse_input(self.ground_truth)
         m = torch.from_numpy(np.ascontiguousarray(self.joints, dtype=np.float64))
-        return features.sparse_from_globals(m[..., :3, :3], m[..., :3, 3]).float()
-
-
-@dataclass
-class Result:
-    """Reconstructed motion, AMASS world frame (torch tensors on the CPU)."""
-
-    local_rot: Any  # (N, 22, 3, 3)
-    trans: Any      # (N, 3)
-    fps: float
-    name: str
+        return model.sparse_from_globals(m[..., :3, :3], m[..., :3, 3]).float()
 
 
 def _stack(trk: Any) -> np.ndarray:
@@ -77,10 +67,9 @@ def _stack(trk: Any) -> np.ndarray:
 
 def take_from_raw(raw: Any, offsets: Any, name: str, source: str) -> Take:
     """Device poses (a model.tracking.recording.Tracking loaded with offsets="none") + offsets -> Take."""
-    tracking = deps.model_module("tracking.recording")
-    off = offsets if isinstance(offsets, tracking.Offsets) else (
-        tracking.offset_preset(offsets) if isinstance(offsets, str) else tracking.Offsets.from_dict(offsets))
-    joints = tracking.apply_offsets(raw, off)
+    off = offsets if isinstance(offsets, model.Offsets) else (
+        model.offset_preset(offsets) if isinstance(offsets, str) else model.Offsets.from_dict(offsets))
+    joints = model.apply_offsets(raw, off)
     warnings = list(getattr(raw, "warnings", ()) or ()) + list(off.notes)
     return Take(name=name, source=source, fps=float(raw.fps), joints=_stack(joints), devices=_stack(raw),
                 offsets=off.to_dict(), warnings=warnings)
@@ -90,10 +79,9 @@ def load_tracking_take(path: str | Path, *, offsets: Any = "none", **options: An
     """A tracking file (CSV/TSV/JSONL/BVH) -> Take; options go to model.tracking.recording.load_tracking."""
     deps.require_torch()
     path = Path(path)
-    tracking = deps.model_module("tracking.recording")
     opts = {k: v for k, v in options.items() if v is not None}
     opts.setdefault("fps", MODEL_FPS)
-    raw = tracking.load_tracking(path, offsets="none", **opts)
+    raw = model.load_tracking(path, offsets="none", **opts)
     return take_from_raw(raw, offsets, path.stem, str(path))
 
 
@@ -101,8 +89,7 @@ def take_from_matrices(times: np.ndarray, head: np.ndarray, left: np.ndarray, ri
                        name: str, source: str, offsets: str = "none", convention: str = "blender") -> Take:
     """Device world matrices sampled from scene objects (Blender world, metres) -> Take at the model rate."""
     deps.require_torch()
-    tracking = deps.model_module("tracking.recording")
-    raw = tracking.tracking_from_matrices(np.asarray(times, dtype=np.float64), head, left, right,
+    raw = model.tracking_from_matrices(np.asarray(times, dtype=np.float64), head, left, right,
                                           convention=convention, units="m", offsets="none", fps=MODEL_FPS,
                                           source=source)
     return take_from_raw(raw, offsets, name, source)
@@ -115,15 +102,14 @@ def take_from_motion(motion: Any, name: str, source: str) -> Take:
     model.eval.evaluate does: the empties show exactly what the model is given.
     """
     torch = deps.require_torch()
-    skeleton = deps.model_module("body.skeleton")
-    rest = skeleton.rest_joints("male", dtype=torch.float64)
+    rest = model.skeleton.rest_joints("male", dtype=torch.float64)
     local_rot, trans = motion.local_rot.double(), motion.trans.double()
     if abs(float(motion.fps) - MODEL_FPS) > 1e-6:
-        local_rot, trans = deps.model_module("convert").resample(local_rot, trans, float(motion.fps), MODEL_FPS)
-        motion = deps.model_module("body.motion").Motion(local_rot, trans, MODEL_FPS, gender=motion.gender,
+        local_rot, trans = model.resample(local_rot, trans, float(motion.fps), MODEL_FPS)
+        motion = model.Motion(local_rot, trans, MODEL_FPS, gender=motion.gender,
                                                      betas=motion.betas, source=motion.source, meta=motion.meta)
-    pos, rot = skeleton.forward_kinematics(local_rot, trans, rest)
-    idx = list(skeleton.SPARSE_JOINTS)
+    pos, rot = model.skeleton.forward_kinematics(local_rot, trans, rest)
+    idx = list(model.skeleton.SPARSE_JOINTS)
     mats = np.zeros((pos.shape[0], 3, 4, 4))
     mats[..., :3, :3] = rot[:, idx].numpy()
     mats[..., :3, 3] = pos[:, idx].numpy()
@@ -136,7 +122,7 @@ def load_motion_take(path: str | Path, fps: float = MODEL_FPS) -> Take:
     """AMASS .npz (or a full-body BVH) ground truth -> benchmark-mode Take."""
     deps.require_torch()
     path = Path(path)
-    motion = deps.model_module("mocap.io").load_motion(path, fps=fps)
+    motion = model.load_motion(path, fps=fps)
     return take_from_motion(motion, path.stem, str(path))
 
 
@@ -147,8 +133,8 @@ def load_ground_truth(path: str | Path, fps: float = MODEL_FPS) -> Any:
     if not path.is_file():
         raise FileNotFoundError(2, "No such file", str(path))
     if path.suffix.lower() not in (".npz", ".bvh"):
-        raise ValueError(f"{path.name}: ground truth must be an AMASS .npz or a full-body .bvh")
-    return deps.model_module("mocap.io").load_motion(path, fps=fps)
+        raise model.InputError(f"{path.name}: ground truth must be an AMASS .npz or a full-body .bvh")
+    return model.load_motion(path, fps=fps)
 
 
 def load_any_take(path: str | Path, **tracking_options: Any) -> Take:
@@ -163,7 +149,7 @@ def load_any_take(path: str | Path, **tracking_options: Any) -> Take:
     if suffix in MOTION_SUFFIXES:
         return load_motion_take(path)
     if suffix not in TRACKING_SUFFIXES:
-        raise ValueError(f"{path.name}: unsupported file type {suffix or '(none)'} "
+        raise model.InputError(f"{path.name}: unsupported file type {suffix or '(none)'} "
                          f"(expected one of {', '.join(INPUT_SUFFIXES)})")
     try:
         return load_tracking_take(path, **tracking_options)
@@ -195,32 +181,19 @@ _RECONSTRUCTORS: dict[tuple[str, str], Any] = {}
 _LOCK = threading.Lock()
 
 
-def resolve_device(device: str) -> str:
-    """UI enum value (AUTO/CPU/CUDA/...) or a torch device string -> what Reconstructor takes."""
-    d = (device or "auto").lower()
-    if d in ("auto", "prefs", ""):
-        return "auto"
-    if d != "cpu":
-        avail = deps.available_devices()
-        if not any(a == d or a.startswith(d + ":") or d.startswith(a) for a in avail):
-            raise ValueError(f"device {device!r} is not available here (available: {', '.join(avail)})")
-    return d
-
-
 def reconstructor(weights: str | Path | None = None, device: str = "auto") -> Any:
     """A model.nn.inference.Reconstructor, cached per (weights, device) so weights load once per session."""
     deps.require_torch()
-    inference = deps.model_module("nn.inference")
     if weights in (None, ""):
         weights = deps.bundled_weights()
     if weights is not None and not Path(weights).is_file():
         raise FileNotFoundError(2, "weights file not found", str(weights))
-    dev = resolve_device(device)
+    dev = model.resolve_device(device)
     key = (str(weights or ""), dev)
     with _LOCK:
         rec = _RECONSTRUCTORS.get(key)
         if rec is None:
-            rec = inference.Reconstructor(weights, device=dev)
+            rec = model.Reconstructor(weights, device=dev)
             _RECONSTRUCTORS[key] = rec
     return rec
 
@@ -232,44 +205,37 @@ def clear_cache() -> None:
 
 def cancelled_type() -> type[BaseException]:
     """model.nn.inference.Cancelled (the exception a cancelled run raises)."""
-    return deps.model_module("nn.inference").Cancelled
+    return model.Cancelled
 
 
 def calibrate_take(take: Take, frame_index: int) -> Take:
     """New offsets from a T-pose at frame_index (model.tracking.recording.calibrate_from_tpose), applied to the devices."""
     deps.require_torch()
-    tracking = deps.model_module("tracking.recording")
     if take.devices is None:
-        raise ValueError(f"{take.name}: a ground-truth take has no device poses to calibrate")
+        raise model.InputError(f"{take.name}: a ground-truth take has no device poses to calibrate")
     if not 0 <= frame_index < take.num_frames:
-        raise ValueError(f"{take.name}: frame {frame_index} is outside the take (0..{take.num_frames - 1})")
+        raise model.InputError(f"{take.name}: frame {frame_index} is outside the take (0..{take.num_frames - 1})")
     d = take.devices
-    raw = tracking.Tracking(times=np.arange(take.num_frames) / take.fps, head=d[:, 0], left=d[:, 1],
+    raw = model.Tracking(times=np.arange(take.num_frames) / take.fps, head=d[:, 0], left=d[:, 1],
                             right=d[:, 2], fps=take.fps, source=take.source)
-    offsets = tracking.calibrate_from_tpose(raw, frame_index)
+    offsets = model.calibrate_from_tpose(raw, frame_index)
     return take_from_raw(raw, offsets, take.name, take.source)
 
 
 def reconstruct(take: Take, rec: Any, *, steps: int | None = None, seed: int = 0, overlap: int | None = None,
-                progress: Progress | None = None, cancel: threading.Event | None = None) -> Result:
+                progress: Progress | None = None, cancel: threading.Event | None = None) -> "Motion":
     """Run the model on a take; raises model.nn.inference.Cancelled when ``cancel`` gets set."""
     deps.require_torch()
     if abs(float(take.fps) - float(rec.fps)) > 1e-6:
-        raise ValueError(f"{take.name}: input is {take.fps:g} fps but the model expects {rec.fps:g} fps")
+        raise model.InputError(f"{take.name}: input is {take.fps:g} fps but the model expects {rec.fps:g} fps")
     out = rec.run(take.sparse(), steps=steps, seed=seed, overlap=overlap, progress=progress, cancel=cancel)
-    return Result(out.local_rot.detach().cpu(), out.trans.detach().cpu(), float(out.fps), take.name)
+    return model.Motion(out.local_rot.detach().cpu(), out.trans.detach().cpu(), float(out.fps), source=take.name)
 
 
-def resample_result(result: Result, fps: float) -> Result:
+def resample_result(result: "Motion", fps: float) -> "Motion":
     """The result by time at another frame rate (the scene's)."""
-    convert = deps.model_module("convert")
-    rot, trans = convert.resample(result.local_rot, result.trans, result.fps, fps)
-    return Result(rot, trans, float(fps), result.name)
-
-
-def result_motion(result: Result) -> Any:
-    """Result -> model.body.motion.Motion (for the npz / BVH writers)."""
-    return deps.model_module("body.motion").Motion(result.local_rot, result.trans, result.fps, source=result.name)
+    rot, trans = model.resample(result.local_rot, result.trans, result.fps, fps)
+    return model.Motion(rot, trans, float(fps), source=result.source)
 
 
 @dataclass
@@ -282,15 +248,13 @@ class Evaluation:
     warnings: list[str] = field(default_factory=list)
 
 
-def evaluate_result(result: Result, ground_truth: Any) -> Evaluation:
+def evaluate_result(result: "Motion", ground_truth: Any) -> Evaluation:
     """Metrics and per-joint errors of a result against a ground-truth Motion, both from frame 0.
 
     The two are time-aligned by their first frames; a length mismatch is trimmed to the shorter one
     (with a warning), a rate mismatch resamples the result to the ground truth's rate.
     """
     torch = deps.require_torch()
-    evaluate = deps.model_module("eval.evaluate")
-    motion_mod = deps.model_module("body.motion")
     warnings = []
     gt = ground_truth
     if abs(float(result.fps) - float(gt.fps)) > 1e-6:
@@ -299,31 +263,31 @@ def evaluate_result(result: Result, ground_truth: Any) -> Evaluation:
     if n != gt.num_frames or n != int(result.local_rot.shape[0]):
         warnings.append(f"reconstruction has {int(result.local_rot.shape[0])} frames and ground truth "
                         f"{gt.num_frames}: compared over the first {n}")
-        gt = motion_mod.Motion(gt.local_rot[:n], gt.trans[:n], gt.fps, gender=gt.gender, betas=gt.betas,
+        gt = model.Motion(gt.local_rot[:n], gt.trans[:n], gt.fps, gender=gt.gender, betas=gt.betas,
                                source=gt.source, meta=gt.meta)
-        result = Result(result.local_rot[:n], result.trans[:n], result.fps, result.name)
+        result = model.Motion(result.local_rot[:n], result.trans[:n], result.fps, source=result.source)
     with torch.no_grad():
-        metrics = evaluate.evaluate_motion(result, gt)
-        errors = evaluate.joint_errors(result, gt)
+        metrics = model.evaluate_motion(result, gt)
+        errors = model.joint_errors(result, gt)
     return Evaluation(dict(metrics), np.asarray(errors, dtype=np.float64), float(gt.fps), warnings)
 
 
 # --------------------------------------------------------------------------------------------------
 # Errors
 
+def is_expected_error(ex: BaseException) -> bool:
+    """Bad input or setup the user can fix (a model.InputError, a path the OS refuses, no torch): one line
+    is the whole story. Anything else is a bug and keeps its traceback in the console."""
+    return model.is_input_error(ex) or isinstance(ex, deps.MissingTorch)
+
+
 def error_line(ex: BaseException, path: str | Path | None = None) -> str:
     """An exception as one readable line (no traceback), prefixed with the file name when it lacks it."""
-    if isinstance(ex, FileNotFoundError) and ex.filename:
-        text = f"file not found: {ex.filename}"
-    else:
-        text = " ".join(str(ex).split()) or type(ex).__name__
+    if not is_expected_error(ex):
+        return f"internal error ({type(ex).__name__}: {model.one_line(ex)}); the traceback is in the console"
+    text = model.one_line(ex)
     if path is not None and not isinstance(ex, deps.MissingTorch):  # that one is not about the file
         name = Path(path).name
         if name and name not in text:
             text = f"{name}: {text}"
     return text
-
-
-def is_expected_error(ex: BaseException) -> bool:
-    """Bad input or environment (one line is the whole story) rather than a bug (worth a traceback)."""
-    return isinstance(ex, (ValueError, OSError, KeyError, deps.MissingTorch, ImportError))

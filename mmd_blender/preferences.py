@@ -8,6 +8,7 @@ from pathlib import Path
 import bpy
 
 from . import deps
+from . import model_api
 
 ADDON_ID = __package__
 DEVICE_ITEMS = [
@@ -81,7 +82,7 @@ class MMDPreferences(bpy.types.AddonPreferences):
         col = layout.column()
         col.prop(self, "device")
         if "torch" in sys.modules:
-            col.label(text="Available: " + ", ".join(deps.available_devices()))
+            col.label(text="Available: " + ", ".join(model_api.available_devices()))
         else:
             col.operator("mmd.check_torch", icon="VIEWZOOM")
         col.prop(self, "weights")

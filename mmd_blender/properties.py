@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import bpy
 
-from . import deps, takes
+from . import takes
 from .preferences import DEVICE_ITEMS
+from .model_api import model
 
 RUN_DEVICE_ITEMS = [("PREFS", "Preferences", "Use the device set in the add-on preferences"), *DEVICE_ITEMS]
 COLORMAP_ITEMS = [("VIRIDIS", "Viridis", "Perceptual, dark blue (low error) to yellow (high)"),
@@ -28,8 +29,7 @@ def _ghost_update(self: "MMDSceneSettings", context: bpy.types.Context) -> None:
 
 def legend_colour(settings: "MMDSceneSettings", k: int) -> tuple[float, float, float]:
     """sRGB colour of legend box k: the map at the middle of that box's value range."""
-    cmap = deps.model_module("eval.colormap")
-    c = cmap.apply((k + 0.5) / LEGEND_STEPS, 0.0, 1.0, settings.heatmap_colormap.lower())
+    c = model.colormap.apply((k + 0.5) / LEGEND_STEPS, 0.0, 1.0, settings.heatmap_colormap.lower())
     return float(c[0]), float(c[1]), float(c[2])
 
 

@@ -7,7 +7,8 @@ import numpy as np
 from mathutils import Matrix, Vector
 
 from . import anim, deps, takes
-from .pipeline import Result, resample_result
+from .pipeline import resample_result
+from .model_api import model
 
 # Radii (metres) of the proxy body's limb capsules, by SMPL joint index; the rest use _RADIUS_DEFAULT.
 _RADIUS = {0: 0.11, 3: 0.11, 6: 0.12, 9: 0.12, 12: 0.05, 15: 0.09, 1: 0.075, 2: 0.075, 4: 0.055, 5: 0.055,
@@ -24,14 +25,12 @@ def create_armature(scene: bpy.types.Scene, name: str, gender: str = "male",
     ``rest`` (22, 3) SMPL-axes joints replace the gender's table (a shaped SMPL body); they are kept on
     the object (``mmd_rest_joints``) so the keys are written for that skeleton.
     """
-    convert = deps.model_module("convert")
-    skeleton = deps.model_module("body.skeleton")
     torch = deps.require_torch()
     if rest is None:
-        rest_t = skeleton.rest_joints(gender, dtype=torch.float64)
+        rest_t = model.skeleton.rest_joints(gender, dtype=torch.float64)
     else:
-        rest_t = torch.as_tensor(np.asarray(rest, dtype=np.float64).reshape(skeleton.NUM_JOINTS, 3))
-    layout = convert.rig_layout(rest_t)
+        rest_t = torch.as_tensor(np.asarray(rest, dtype=np.float64).reshape(model.skeleton.NUM_JOINTS, 3))
+    layout = model.rig_layout(rest_t)
     arm = bpy.data.armatures.new(name)
     obj = bpy.data.objects.new(name, arm)
     (collection or scene.collection).objects.link(obj)
@@ -76,32 +75,28 @@ def _build_bones(obj: bpy.types.Object, layout: "RigLayout") -> None:  # noqa: F
 
 def rest_joints_of(obj: bpy.types.Object) -> np.ndarray:
     """(22, 3) SMPL-axes rest joints the armature was built on (its own, else its gender's table)."""
-    skeleton = deps.model_module("body.skeleton")
     torch = deps.require_torch()
     if "mmd_rest_joints" in obj.keys():
-        return np.array(obj["mmd_rest_joints"], dtype=np.float64, copy=True).reshape(skeleton.NUM_JOINTS, 3)
+        return np.array(obj["mmd_rest_joints"], dtype=np.float64, copy=True).reshape(model.skeleton.NUM_JOINTS, 3)
     gender = obj.get("mmd_gender", "male")
-    return skeleton.rest_joints(gender if gender in skeleton.GENDERS else "male", dtype=torch.float64).numpy()
+    return model.skeleton.rest_joints(gender if gender in model.skeleton.GENDERS else "male", dtype=torch.float64).numpy()
 
 
 def bone_rest_rotations(obj: bpy.types.Object) -> np.ndarray:
     """(22, 3, 3) rest orientation of each SMPL bone in armature space, as Blender has it (matrix_local)."""
-    skeleton = deps.model_module("body.skeleton")
-    out = np.empty((skeleton.NUM_JOINTS, 3, 3))
-    for j, name in enumerate(skeleton.JOINT_NAMES):
+    out = np.empty((model.skeleton.NUM_JOINTS, 3, 3))
+    for j, name in enumerate(model.skeleton.JOINT_NAMES):
         out[j] = np.array(obj.data.bones[name].matrix_local.to_3x3())
     return out
 
 
-def write_motion(obj: bpy.types.Object, result: Result, action_name: str, frame_start: float) -> bpy.types.Action:
+def write_motion(obj: bpy.types.Object, result: "Motion", action_name: str, frame_start: float) -> bpy.types.Action:
     """Key the result (already at the scene rate) onto the armature as one new Action; one key per frame."""
-    convert = deps.model_module("convert")
-    skeleton = deps.model_module("body.skeleton")
-    quat, loc = convert.rig_channels(result.local_rot, result.trans, bone_rest_rotations(obj), rest_joints_of(obj))
+    quat, loc = model.rig_channels(result.local_rot, result.trans, bone_rest_rotations(obj), rest_joints_of(obj))
     frames = frame_start + np.arange(quat.shape[0], dtype=np.float64)
     action, owner = anim.new_action(obj, action_name)
     try:
-        for j, name in enumerate(skeleton.JOINT_NAMES):
+        for j, name in enumerate(model.skeleton.JOINT_NAMES):
             base = f'pose.bones["{name}"]'
             if j == 0:
                 anim.write_channels(owner, f"{base}.location", frames, loc, group=name)
@@ -137,21 +132,20 @@ def default_body(rest: np.ndarray) -> "BodyMesh | None":  # noqa: F821
         if not path.is_file():
             return None
         _BODY_CACHE.clear()  # one skeleton at a time is what a scene usually needs
-        _BODY_CACHE[key] = deps.model_module("body.mesh").load_body_mesh(rest, path)
+        _BODY_CACHE[key] = model.load_body_mesh(rest, path)
     return _BODY_CACHE[key]
 
 
 def add_body_mesh(obj: bpy.types.Object, collection: bpy.types.Collection,
                   body: "BodyMesh") -> bpy.types.Object:  # noqa: F821 (model.body.mesh.BodyMesh)
     """A mesh object from a model.body.mesh.BodyMesh (SMPL axes), one vertex group per SMPL bone, skinned."""
-    skeleton = deps.model_module("body.skeleton")
     mesh = bpy.data.meshes.new(f"{obj.name} body")
     mesh.from_pydata(body.to_z_up().tolist(), [], body.polygons())
     mesh.polygons.foreach_set("use_smooth", np.ones(len(mesh.polygons), dtype=bool))
     mesh.update()
     ob = _bind(obj, collection, mesh)
     w = np.asarray(body.weights, dtype=np.float64)
-    for j, name in enumerate(skeleton.JOINT_NAMES):
+    for j, name in enumerate(model.skeleton.JOINT_NAMES):
         vg = ob.vertex_groups[name]
         col = w[:, j]
         full = np.flatnonzero(col >= 1.0 - 1e-6)
@@ -167,10 +161,9 @@ def add_body_mesh(obj: bpy.types.Object, collection: bpy.types.Collection,
 
 def _bind(obj: bpy.types.Object, collection: bpy.types.Collection, mesh: bpy.types.Mesh) -> bpy.types.Object:
     """Mesh object parented to the armature with its 22 vertex groups and an Armature modifier."""
-    skeleton = deps.model_module("body.skeleton")
     body = bpy.data.objects.new(f"{obj.name} body", mesh)
     collection.objects.link(body)
-    for name in skeleton.JOINT_NAMES:
+    for name in model.skeleton.JOINT_NAMES:
         body.vertex_groups.new(name=name)
     body.parent = obj
     mod = body.modifiers.new("Armature", "ARMATURE")
@@ -189,16 +182,15 @@ def body_of(obj: bpy.types.Object) -> bpy.types.Object | None:
 
 def add_capsule_mesh(obj: bpy.types.Object, collection: bpy.types.Collection) -> bpy.types.Object:
     """The fallback body (no mesh asset): one capsule per bone plus a sphere per joint, rigidly skinned."""
-    skeleton = deps.model_module("body.skeleton")
     bm = bmesh.new()
     deform = bm.verts.layers.deform.verify()
-    for j, name in enumerate(skeleton.JOINT_NAMES):
+    for j, name in enumerate(model.skeleton.JOINT_NAMES):
         bone = obj.data.bones[name]
         radius = _RADIUS.get(j, _RADIUS_DEFAULT)
         length = bone.length
         head = bone.head_local.copy()
         mid = bone.matrix_local @ Matrix.Translation((0, length / 2, 0))
-        if j == skeleton.HEAD:  # a skull rather than a limb
+        if j == model.skeleton.HEAD:  # a skull rather than a limb
             made = bmesh.ops.create_uvsphere(bm, u_segments=16, v_segments=10, radius=length * 0.55, matrix=mid)
         else:
             tip = radius * 0.8 if j in (0, 3, 6, 9) else radius * 0.6
@@ -218,7 +210,7 @@ def add_capsule_mesh(obj: bpy.types.Object, collection: bpy.types.Collection) ->
     return body
 
 
-def add_result(scene: bpy.types.Scene, result: Result, *, name: str, frame_start: float | None = None,
+def add_result(scene: bpy.types.Scene, result: "Motion", *, name: str, frame_start: float | None = None,
                gender: str = "male", proxy_mesh: bool = True, body: "BodyMesh | None" = None,  # noqa: F821
                rest: np.ndarray | None = None) -> tuple[bpy.types.Object, bpy.types.Action]:
     """A new collection with a new armature keyed by the result; nothing is left behind if it fails.
@@ -257,7 +249,7 @@ def add_result(scene: bpy.types.Scene, result: Result, *, name: str, frame_start
 MOTION_PROP = "mmd_motion"
 
 
-def store_motion(obj: bpy.types.Object, result: Result, frame_start: float) -> None:
+def store_motion(obj: bpy.types.Object, result: "Motion", frame_start: float) -> None:
     """Keep a motion exactly (its own dtype and rate) on the armature, so metrics can be recomputed later."""
     def arr(t):
         a = t.detach().cpu().numpy()
@@ -268,8 +260,8 @@ def store_motion(obj: bpy.types.Object, result: Result, frame_start: float) -> N
                         "trans": arr(result.trans)}
 
 
-def stored_motion(obj: bpy.types.Object) -> tuple[Result, float] | None:
-    """(motion as a Result, scene frame it starts at) kept by :func:`store_motion`, or None."""
+def stored_motion(obj: bpy.types.Object) -> tuple["Motion", float] | None:
+    """(the motion, scene frame it starts at) kept by :func:`store_motion`, or None."""
     if MOTION_PROP not in obj.keys():
         return None
     torch = deps.require_torch()
@@ -281,5 +273,5 @@ def stored_motion(obj: bpy.types.Object) -> tuple[Result, float] | None:
         dtype = np.float32 if getattr(prop, "typecode", "d") == "f" else np.float64
         return torch.from_numpy(np.array(prop, dtype=dtype, copy=True).reshape(shape))
 
-    res = Result(tensor("local_rot", (n, 22, 3, 3)), tensor("trans", (n, 3)), float(d["fps"]), obj.name)
+    res = model.Motion(tensor("local_rot", (n, 22, 3, 3)), tensor("trans", (n, 3)), float(d["fps"]), source=obj.name)
     return res, float(d["frame_start"])

@@ -10,6 +10,7 @@ import numpy as np
 
 from . import anim, deps
 from .pipeline import Take
+from .model_api import model
 
 PROP = "mmd_take"
 DEVICES = ("head", "left", "right")
@@ -20,10 +21,8 @@ _FORMAT = 1
 def _matrix_to_loc_quat(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(N, 4, 4) -> locations (N, 3) and sign-continuous quaternions wxyz (N, 4)."""
     torch = deps.require_torch()
-    rotations = deps.model_module("geom.rotations")
-    convert = deps.model_module("convert")
-    q = rotations.matrix_to_quaternion(torch.from_numpy(np.ascontiguousarray(m[:, :3, :3], dtype=np.float64)))
-    q = convert.make_quaternions_continuous(q)
+    q = model.matrix_to_quaternion(torch.from_numpy(np.ascontiguousarray(m[:, :3, :3], dtype=np.float64)))
+    q = model.make_quaternions_continuous(q)
     return m[:, :3, 3].copy(), q.numpy()
 
 
@@ -93,7 +92,7 @@ def is_take(coll: bpy.types.Collection | None) -> bool:
 def load(coll: bpy.types.Collection) -> Take:
     """The take stored on a collection (ValueError if it holds none)."""
     if not is_take(coll):
-        raise ValueError(f"collection {coll.name!r} holds no MMD tracking take")
+        raise model.InputError(f"collection {coll.name!r} holds no MMD tracking take")
     d = coll[PROP]
     n = int(d["frames"])
     joints = np.asarray(d["joints"], dtype=np.float64).reshape(n, 3, 4, 4)

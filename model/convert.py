@@ -6,7 +6,7 @@ and the plain-Python CLI:
 - the SMPL rest skeleton as an armature layout in Blender's Z-up axes (bone heads, tails, roll hints);
 - SMPL local rotations + root translation -> pose-bone quaternions and pelvis location for a rig whose
   bones have arbitrary rest orientations (whatever Blender gives the bones: we read matrix_local back);
-- resampling a motion by time to another frame rate;
+- resampling a motion by time to another frame rate (``resample``: model.mocap.resample.resample_rotations);
 - a tracking file -> AMASS-style .npz, without Blender:
 
     python -m model.convert INPUT -o OUT.npz [--weights W] [--device cpu] [--steps N] [--seed S]
@@ -14,7 +14,6 @@ and the plain-Python CLI:
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,13 +22,12 @@ import numpy as np
 import torch
 
 from .body import skeleton
-from .geom.rotations import matrix_to_quaternion, quaternion_slerp, quaternion_to_matrix
+from .errors import one_line
+from .geom.frames import Y_UP_TO_Z_UP  # SMPL's native Y-up axes -> the Z-up world
+from .geom.rotations import matrix_to_quaternion
+from .mocap.resample import resample_rotations as resample  # noqa: F401  (the add-on calls it model.resample)
 
 Tensor = torch.Tensor
-
-# SMPL's native axes (Y-up, facing +Z) -> Blender / AMASS world (Z-up, facing -Y): (x, y, z) -> (x, -z, y).
-# The same turn AMASS root orientations carry; a +90 degree rotation about X.
-Y_UP_TO_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 
 # The child a bone points at (its tail); joints missing here are leaves and get a tail of their own.
 BONE_CHILD: dict[int, int] = {0: 3, 1: 4, 2: 5, 3: 6, 4: 7, 5: 8, 6: 9, 7: 10, 8: 11, 9: 12, 12: 15,
@@ -116,33 +114,6 @@ def make_quaternions_continuous(q: Tensor) -> Tensor:
     out = q.clone()
     out[1:] = q[1:] * flips.unsqueeze(-1)
     return out
-
-
-def resample(local_rot: Tensor, trans: Tensor, fps_in: float, fps_out: float) -> tuple[Tensor, Tensor]:
-    """Resample a motion by time: frame k of the output is the motion at k / fps_out seconds.
-
-    Rotations are slerped, translations linearly interpolated; the output covers the input's duration
-    (its last frame is at or before the input's last sample).
-    """
-    n = local_rot.shape[0]
-    if n == 0:
-        raise ValueError("cannot resample an empty motion")
-    if fps_in <= 0 or fps_out <= 0:
-        raise ValueError(f"frame rates must be positive, got {fps_in} -> {fps_out}")
-    if abs(fps_in - fps_out) < 1e-9:
-        return local_rot, trans
-    duration = (n - 1) / fps_in
-    n_out = int(math.floor(duration * fps_out + 1e-6)) + 1
-    src = torch.arange(n_out, dtype=torch.float64) * (fps_in / fps_out)
-    i0 = src.floor().long().clamp(0, n - 1)
-    i1 = (i0 + 1).clamp(max=n - 1)
-    w = (src - i0.double()).clamp(0.0, 1.0)
-    q = matrix_to_quaternion(local_rot.double())
-    qs = quaternion_slerp(q[i0], q[i1], w.view(-1, 1).expand(n_out, q.shape[1]))
-    rot = quaternion_to_matrix(qs).to(local_rot.dtype)
-    tr = trans.double()
-    t = (tr[i0] * (1 - w).unsqueeze(-1) + tr[i1] * w.unsqueeze(-1)).to(trans.dtype)
-    return rot, t
 
 
 def motion_to_bvh(local_rot: Tensor | np.ndarray, trans: Tensor | np.ndarray, fps: float,
@@ -262,14 +233,6 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     print(f"wrote {out}")
     return 0
-
-
-def one_line(ex: BaseException) -> str:
-    """An exception as one readable line (no traceback), for reports and summaries."""
-    text = " ".join(str(ex).split())
-    if isinstance(ex, FileNotFoundError) and ex.filename:
-        text = f"file not found: {ex.filename}"
-    return text or type(ex).__name__
 
 
 if __name__ == "__main__":

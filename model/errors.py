@@ -77,7 +77,8 @@ def is_input_error(ex: BaseException) -> bool:
 def one_line(ex: BaseException) -> str:
     """An exception as one readable line (no traceback), for reports and summaries."""
     if isinstance(ex, _FILE_ERRORS) and ex.filename:
-        what = {FileNotFoundError: "file not found", IsADirectoryError: "is a folder, not a file",
-                NotADirectoryError: "not a folder", PermissionError: "permission denied"}[type(ex)]
-        return f"{what}: {ex.filename}"
+        for kind, what in ((FileNotFoundError, "file not found"), (IsADirectoryError, "is a folder, not a file"),
+                           (NotADirectoryError, "not a folder"), (PermissionError, "permission denied")):
+            if isinstance(ex, kind):
+                return f"{what}: {ex.filename}"
     return " ".join(str(ex).split()) or type(ex).__name__

@@ -18,9 +18,8 @@ Sections (``--only`` / ``--skip`` pick them):
 - ``agrol``: the AGRoL-style MLP denoiser (window 196) on the same work.
 - ``peak``: achieved GFLOP/s of a large fp32 and bf16 matmul on the same threads, the model's FLOPs
   (counted, see ``count_flops``) and the fraction of the limit the throughput runs reach.
-- ``e2e``: a 60 s, 60 fps tracking CSV (written by model.tracking.write_tracking) -> parse -> inference ->
-  keyed armature in bpy via mmd_blender (subprocess; skipped with a message when that is not possible),
-  for the default config and, when assets/mmd_weights.safetensors exists, the bundled weights.
+- (the end-to-end Blender stage, recording -> keyed armature, lives with the add-on:
+  ``python -m mmd_blender.dev.bench_blender``; ``python build.py bench`` runs both)
 - ``memory``: peak RSS of a fresh process reconstructing a 1-hour recording (216,000 frames). Without
   ``--hour`` it uses a tiny model and 1 sampling step (the recording-sized buffers dominate; takes
   seconds); ``--hour`` uses the default config at ``--steps`` (minutes on a CPU).
@@ -41,7 +40,6 @@ import resource
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
@@ -58,7 +56,7 @@ from ..paths import PACKAGE_DIR
 
 ROOT = PACKAGE_DIR.parent
 BUNDLED_JSON = ROOT / "assets" / "mmd_weights.json"
-SECTIONS = ("scan", "model", "agrol", "peak", "e2e", "memory")
+SECTIONS = ("scan", "model", "agrol", "peak", "memory")
 RESULT_TAG = "MMD_BENCH_RESULT "
 HOUR_FRAMES = 216_000
 # Explicit FLOP count of the selective scan (FlopCounterMode cannot see inside the C kernel), per
@@ -370,12 +368,11 @@ def bf16_error(cfg: ModelConfig, device: str, steps: int, weights: Path | None =
 
 
 @contextlib.contextmanager
-def _plain_torch() -> Iterator[None]:
+def _plain_torch(model: torch.nn.Module) -> Iterator[None]:
     """Plain-torch MambaLayer forward (every matmul/conv visible to FlopCounterMode)."""
     from ..nn import network
 
-    ctx = getattr(network, "fused_inference", None)
-    with ctx(False) if ctx is not None else contextlib.nullcontext():
+    with network.fused_inference(model, False):
         yield
 
 
@@ -394,7 +391,7 @@ def count_flops(cfg: ModelConfig) -> dict[str, float]:
 
     handles = [m.register_forward_pre_hook(hook) for m in model.modules() if isinstance(m, MambaLayer)]
     counter = FlopCounterMode(display=False)
-    with torch.no_grad(), _plain_torch(), counter:
+    with torch.no_grad(), _plain_torch(model), counter:
         model(torch.randn(1, T, features.POSE_DIM), torch.tensor([400]), torch.randn(1, T, features.SPARSE_DIM))
     for h in handles:
         h.remove()
@@ -471,86 +468,6 @@ def _run_worker(kind: str, params: dict[str, Any], timeout: float) -> dict[str, 
 
 def _emit(result: dict[str, Any]) -> None:
     print(RESULT_TAG + json.dumps(result), flush=True)
-
-
-def synthetic_tracking(seconds: float, fps: float = 60.0):
-    """A smooth, deterministic head + wrists recording (joint poses, Blender world) as model.tracking.Tracking."""
-    import numpy as np
-
-    from ..tracking.recording import Tracking
-    from ..tracking.formats import axis_rotation
-
-    n = int(round(seconds * fps)) + 1
-    t = np.arange(n) / fps
-    upright = axis_rotation("x", 90.0)  # an upright body facing world -Y
-    yaw = axis_rotation("z", 25.0 * np.sin(0.4 * t))
-    rot = yaw @ upright
-
-    def pose(pos: np.ndarray) -> np.ndarray:
-        m = np.tile(np.eye(4), (n, 1, 1))
-        m[:, :3, :3] = rot
-        m[:, :3, 3] = pos
-        return m
-
-    sway = np.stack([0.05 * np.sin(0.5 * t), 0.05 * np.cos(0.3 * t), 1.6 + 0.02 * np.sin(2.0 * t)], axis=1)
-    swing = 0.15 * np.sin(1.3 * t)
-    left = sway + np.stack([0.25 + 0 * t, -0.2 + swing, -0.45 + 0.1 * np.cos(1.3 * t)], axis=1)
-    right = sway + np.stack([-0.25 + 0 * t, -0.2 - swing, -0.45 - 0.1 * np.cos(1.3 * t)], axis=1)
-    return Tracking(times=t, head=pose(sway), left=pose(left), right=pose(right), fps=fps, source="synthetic")
-
-
-def e2e_worker(params: dict[str, Any]) -> dict[str, Any]:
-    """Tracking CSV -> Take -> reconstruction -> keyed armature in bpy, timed per stage (runs in a subprocess)."""
-    torch.set_num_threads(int(params["threads"]))
-    out: dict[str, Any] = {"status": "ok", "seconds": params["seconds"], "config": params["config"]}
-    t0 = time.perf_counter()
-    try:
-        import bpy  # noqa: F401
-        from mmd_blender import pipeline, rig, takes
-        needed = [(pipeline, "load_tracking_take"), (pipeline, "reconstruct"), (rig, "add_result"), (takes, "add_take")]
-        missing = [f"{m.__name__}.{a}" for m, a in needed if not hasattr(m, a)]
-        if missing:
-            return {"status": "skipped", "message": f"mmd_blender is not ready: missing {', '.join(missing)}"}
-    except Exception as ex:
-        return {"status": "skipped", "message": f"mmd_blender/bpy not importable: {type(ex).__name__}: {ex}"}
-    from ..tracking.recording import write_tracking
-
-    stages: dict[str, float] = {"import_bpy_and_addon": time.perf_counter() - t0}
-    with tempfile.TemporaryDirectory(prefix="mmd-bench-") as tmp:
-        csv = Path(tmp) / "recording.csv"
-        t = time.perf_counter()
-        write_tracking(synthetic_tracking(params["seconds"]), csv, "csv", convention="openxr")
-        stages["write_csv_setup"] = time.perf_counter() - t
-        t = time.perf_counter()
-        cfg = ModelConfig.from_dict(params["config_dict"])
-        weights = Path(params["weights"]) if params.get("weights") else None
-        device = params.get("device", "cpu")
-        rec = _reconstructor(cfg, device, weights)
-        rec.diffusion.sample(rec.model, torch.zeros(1, cfg.window, features.SPARSE_DIM, device=device),
-                             features.POSE_DIM, steps=1)
-        stages["model_load_once"] = time.perf_counter() - t
-
-        t = time.perf_counter()
-        take = pipeline.load_tracking_take(csv)
-        stages["parse"] = time.perf_counter() - t
-        t = time.perf_counter()
-        result = pipeline.reconstruct(take, rec, steps=params["steps"])
-        stages["inference"] = time.perf_counter() - t
-
-        bpy.ops.wm.read_homefile(use_empty=True)
-        scene = bpy.context.scene
-        scene.render.fps, scene.render.fps_base = 60, 1.0
-        scene.frame_start = scene.frame_current = scene.frame_end = 1
-        t = time.perf_counter()
-        takes.add_take(scene, take, frame_start=1)
-        stages["key_input_empties"] = time.perf_counter() - t
-        t = time.perf_counter()
-        obj, action = rig.add_result(scene, result, name="bench", frame_start=1, proxy_mesh=True)
-        stages["key_armature"] = time.perf_counter() - t
-        fcurves = sum(1 for _ in __import__("mmd_blender.anim", fromlist=["action_fcurves"]).action_fcurves(obj))
-    out.update(frames=take.num_frames, fcurves=fcurves, keyframes=fcurves * take.num_frames, stages=stages,
-               total_s=sum(stages[k] for k in ("parse", "inference", "key_input_empties", "key_armature")))
-    return out
 
 
 def peak_rss_mb() -> float:
@@ -645,7 +562,6 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--batches", default=None, help="comma-separated windows per batch (default 8,32,128)")
     p.add_argument("--only", default=None, help=f"comma-separated sections from {','.join(SECTIONS)}")
     p.add_argument("--skip", default="", help="comma-separated sections to leave out")
-    p.add_argument("--e2e-seconds", type=float, default=None, help="length of the end-to-end recording (default 60)")
     p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     p.add_argument("--worker-params", default="{}", help=argparse.SUPPRESS)
     return p.parse_args(argv)
@@ -656,7 +572,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.worker:
         params = json.loads(args.worker_params)
         try:
-            _emit({"e2e": e2e_worker, "memory": memory_worker}[args.worker](params))
+            _emit({"memory": memory_worker}[args.worker](params))
         except Exception as ex:  # reported by the parent as one line
             _emit({"status": "failed", "message": f"{type(ex).__name__}: {ex}"})
         return 0
@@ -687,7 +603,6 @@ def main(argv: list[str] | None = None) -> int:
         agrol_cfg = named_config("agrol", latent=32, mlp_layers=2, window=24)
         batches = [1, 2]
         repeats, budget, mm_n = args.repeats or 1, 0.5, 256
-        e2e_seconds = args.e2e_seconds or 1.0
         mem_frames, mem_cfg_name = 1_000, "tiny"
         mem_cfg = named_config("mmd", latent=8, window=16, blocks=[1, 1, 1, 1, 1])
         scan_batches = [1]
@@ -697,7 +612,6 @@ def main(argv: list[str] | None = None) -> int:
         agrol_cfg = named_config("agrol")
         batches = [8, 32, 128]
         repeats, budget, mm_n = args.repeats or 5, 20.0, 2048
-        e2e_seconds = args.e2e_seconds or 60.0
         mem_frames = HOUR_FRAMES
         if args.hour:
             mem_cfg_name, mem_cfg = "mmd", main_cfg
@@ -710,7 +624,7 @@ def main(argv: list[str] | None = None) -> int:
     results: dict[str, Any] = {
         "version": 1, "quick": quick, "device_requested": args.device, "notes": notes,
         "machine": machine_info(device), "load": {"start": load_info()}, "steps": args.steps,
-        "targets": {"poses_per_s": 1000.0, "latency_ms": 250.0, "scan_speedup": 5.0, "e2e_s": 10.0},
+        "targets": {"poses_per_s": 1000.0, "latency_ms": 250.0, "scan_speedup": 5.0},
         "configs": {}, "throughput": {}, "tables": {},
     }
     ld = results["load"]["start"]
@@ -835,25 +749,6 @@ def main(argv: list[str] | None = None) -> int:
         results["cuda_graphs"] = [cuda_graph_latency(main_cfg, args.steps, repeats, d) for d in ("fp32", "bf16")]
         print("\n== CUDA graphs (batch-1 window):", results["cuda_graphs"])
     threads = torch.get_num_threads()
-    lap("e2e")
-    if "e2e" in sections:
-        runs = [(main_name, main_cfg, None)]
-        if second[3] is not None and not quick:
-            runs.append((second[0], second[1], second[3]))  # what a user of the extension gets
-        results["e2e"] = {}
-        for name, cfg, weights in runs:
-            params = {"seconds": e2e_seconds, "steps": args.steps, "threads": threads, "config": name,
-                      "device": device, "config_dict": cfg.to_dict(), "weights": str(weights) if weights else None}
-            e2e = _run_worker("e2e", params, timeout=1800)
-            results["e2e"][name] = e2e
-            if e2e.get("status") == "ok":
-                st = e2e["stages"]
-                kind = "bundled weights" if weights else "random weights"
-                print(f"\n== end to end, {name} ({kind}): {e2e_seconds:g} s "
-                      f"recording ({e2e['frames']} frames, {e2e['keyframes']} keys) -> keyed armature: "
-                      f"{e2e['total_s']:.2f} s\n   " + ", ".join(f"{k} {v:.2f}s" for k, v in st.items()), flush=True)
-            else:
-                print(f"\n== end to end, {name}: {e2e.get('status')}: {e2e.get('message')}", flush=True)
     lap("memory")
     if "memory" in sections:
         params = {"frames": mem_frames, "steps": args.steps if mem_cfg_name == "mmd" else 1, "threads": threads,

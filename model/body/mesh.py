@@ -32,7 +32,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import InputError
 from . import skeleton
+from ..geom.rotations_np import rotation_between
 from ..paths import ASSETS_DIR
 
 ASSET_NAME = "body_mesh.npz"
@@ -94,22 +96,6 @@ class BodyMesh:
 def _unit(v: np.ndarray) -> np.ndarray:
     n = np.linalg.norm(v, axis=-1, keepdims=True)
     return v / np.maximum(n, 1e-12)
-
-
-def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The smallest rotation (3, 3) taking direction a onto direction b."""
-    a, b = _unit(np.asarray(a, dtype=np.float64)), _unit(np.asarray(b, dtype=np.float64))
-    axis = np.cross(a, b)
-    s, c = np.linalg.norm(axis), float(np.dot(a, b))
-    if s < 1e-12:
-        if c > 0:
-            return np.eye(3)
-        perp = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
-        k = _unit(perp)
-        return 2.0 * np.outer(k, k) - np.eye(3)  # half turn about any perpendicular axis
-    k = axis / s
-    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + s * kx + (1.0 - c) * (kx @ kx)
 
 
 def segment_directions(joints: np.ndarray, tips: np.ndarray | None = None) -> np.ndarray:
@@ -185,7 +171,7 @@ def load_body_mesh(rest: np.ndarray | None = None, path: str | Path | None = Non
     with np.load(path, allow_pickle=False) as z:
         data = {k: z[k] for k in z.files}
     if int(data.get("format", 0)) != _FORMAT:
-        raise ValueError(f"{path}: unsupported body mesh format {data.get('format')!r}")
+        raise InputError(f"{path}: unsupported body mesh format {data.get('format')!r}")
     weights = data["weights"].astype(np.float64)
     weights /= weights.sum(axis=1, keepdims=True)
     if rest is None:
@@ -386,10 +372,10 @@ def read_model_npz(path: str | Path) -> dict[str, np.ndarray]:
         with np.load(path, allow_pickle=False) as z:
             data = {k: np.asarray(z[k]) for k in z.files}
     except ValueError as ex:
-        raise ValueError(f"{path.name}: holds Python objects (needs pickle, refused): {ex}") from None
+        raise InputError(f"{path.name}: holds Python objects (needs pickle, refused): {ex}") from None
     missing = [k for k in _REQUIRED_KEYS if k not in data]
     if missing:
-        raise ValueError(f"{path.name}: not an SMPL-family model (missing {', '.join(missing)})")
+        raise InputError(f"{path.name}: not an SMPL-family model (missing {', '.join(missing)})")
     return data
 
 

@@ -5,6 +5,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from ..errors import InputError
 from . import skeleton
 
 Tensor = torch.Tensor
@@ -23,17 +24,19 @@ class Motion:
     fps: float
     gender: str = "male"
     betas: Tensor | None = None
-    source: str = ""
+    source: str = ""                        # file path or take name: what the motion is of
     meta: dict = field(default_factory=dict)
+    joints: Tensor | None = None            # (N, 22, 3) global joint positions, when already computed
+
 
     def __post_init__(self) -> None:
         n = self.local_rot.shape[0]
         if self.local_rot.shape[1:] != (skeleton.NUM_JOINTS, 3, 3):
-            raise ValueError(f"{self.source or 'motion'}: local_rot must be (N, 22, 3, 3), got {tuple(self.local_rot.shape)}")
+            raise InputError(f"{self.source or 'motion'}: local_rot must be (N, 22, 3, 3), got {tuple(self.local_rot.shape)}")
         if self.trans.shape != (n, 3):
-            raise ValueError(f"{self.source or 'motion'}: trans must be ({n}, 3), got {tuple(self.trans.shape)}")
+            raise InputError(f"{self.source or 'motion'}: trans must be ({n}, 3), got {tuple(self.trans.shape)}")
         if self.fps <= 0:
-            raise ValueError(f"{self.source or 'motion'}: fps must be positive, got {self.fps}")
+            raise InputError(f"{self.source or 'motion'}: fps must be positive, got {self.fps}")
 
     @property
     def num_frames(self) -> int:
@@ -42,6 +45,10 @@ class Motion:
     @property
     def duration(self) -> float:
         return (self.num_frames - 1) / self.fps
+
+    def positions(self) -> Tensor:
+        """(N, 22, 3) global joint positions: the stored ones, else by forward kinematics."""
+        return self.joints if self.joints is not None else self.global_joints()[0]
 
     def global_joints(self, rest: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """(N, 22, 3) positions and (N, 22, 3, 3) global rotations by forward kinematics."""

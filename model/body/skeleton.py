@@ -12,6 +12,7 @@ from functools import lru_cache
 from pathlib import Path
 
 import torch
+from ..errors import InputError, OptionError
 from ..paths import DATA_DIR, PACKAGE_DIR
 
 Tensor = torch.Tensor
@@ -52,14 +53,14 @@ def rest_joints_file() -> Path:
 @lru_cache(maxsize=None)
 def _rest_table(gender: str) -> tuple[tuple[float, float, float], ...]:
     if gender not in GENDERS:
-        raise ValueError(f"gender must be one of {GENDERS}, got {gender!r}")
+        raise OptionError(f"gender must be one of {GENDERS}, got {gender!r}")
     path = rest_joints_file()
     data = json.loads(path.read_text())
     if tuple(data["joint_names"]) != JOINT_NAMES or tuple(data["parents"]) != PARENTS:
-        raise ValueError(f"{path}: joint names/parents differ from the SMPL 22-joint body")
+        raise InputError(f"{path}: joint names/parents differ from the SMPL 22-joint body")
     joints = data[gender]["joints"]
     if len(joints) != NUM_JOINTS:
-        raise ValueError(f"{path}: {gender} has {len(joints)} joints, expected {NUM_JOINTS}")
+        raise InputError(f"{path}: {gender} has {len(joints)} joints, expected {NUM_JOINTS}")
     return tuple(tuple(float(v) for v in j) for j in joints)
 
 

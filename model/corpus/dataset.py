@@ -37,6 +37,7 @@ import torch
 from ..body import features
 from ..body import skeleton
 from ..body.motion import Motion
+from ..geom.rotations import yaw_matrix
 from ..mocap.io import iter_motion_files, load_motion
 from ..paths import SPLITS_DIR
 
@@ -226,13 +227,6 @@ def load_split_motions(cache_dir: str | Path, split: str | Path | Sequence[str] 
 # ----------------------------------------------------------------------------------------------
 # window sampler
 
-def yaw_matrices(angles: Tensor) -> Tensor:
-    """(B,) radians -> (B, 3, 3) rotations about world Z."""
-    c, s = torch.cos(angles), torch.sin(angles)
-    z, o = torch.zeros_like(c), torch.ones_like(c)
-    return torch.stack([c, -s, z, s, c, z, z, z, o], -1).reshape(angles.shape + (3, 3))
-
-
 def augment_batch(sparse: Tensor, pose6d: Tensor, yaw: Tensor, shift: Tensor) -> tuple[Tensor, Tensor]:
     """Turn whole windows about world Z by `yaw` (B, 3, 3) and move them by `shift` (B, 3).
 
@@ -313,7 +307,7 @@ class WindowSampler:
         idx = self.starts[pick][:, None] + self._steps[None, :]
         sparse, pose = self.sparse[idx], self.pose6d[idx]
         if self.augment:
-            yaw = yaw_matrices(torch.rand(self.batch, generator=self.generator) * (2 * math.pi))
+            yaw = yaw_matrix(torch.rand(self.batch, generator=self.generator) * (2 * math.pi))
             shift = torch.zeros(self.batch, 3)
             shift[:, :2] = (torch.rand(self.batch, 2, generator=self.generator) * 2 - 1) * self.shift_range
             sparse, pose = augment_batch(sparse, pose, yaw, shift)

@@ -1,7 +1,7 @@
 """Two trivial baselines that run through the same evaluation as the model.
 
-Both take the protocol's sparse input (N, 54) and return a :class:`Prediction` with the same fields
-as ``model.inference.Reconstruction``; the root translation is always the protocol's
+Both take the protocol's sparse input (N, 54) and return a `Motion` (joint positions included), as
+``model.nn.inference.Reconstructor`` does; the root translation is always the protocol's
 ``features.root_from_head`` (tracked head minus the pose's head offset), as for the model.
 
 - ``mean_pose``: one fixed body pose, the chordal mean of every training frame's local rotations
@@ -20,31 +20,22 @@ Fitted baselines save to / load from ``.npz`` (plain arrays, no pickle).
 from __future__ import annotations
 
 from collections.abc import Iterable
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from ..errors import InputError, OptionError
 from ..body import features
 from ..body import skeleton
 from ..body.motion import Motion
-from ..geom.rotations import matrix_to_quaternion, quaternion_to_matrix, sixd_to_matrix
+from ..geom.rotations import matrix_to_quaternion, quaternion_to_matrix, sixd_to_matrix, yaw_matrix
+from ..geom.rotations_np import project_to_rotation
 
 Tensor = torch.Tensor
 
 NAMES = ("mean_pose", "nearest")
 FORWARD = (0.0, 0.0, 1.0)  # a SMPL body (and its head joint) faces +Z in its own frame
-
-
-@dataclass
-class Prediction:
-    """Same fields as ``model.inference.Reconstruction``."""
-
-    local_rot: Tensor  # (N, 22, 3, 3)
-    trans: Tensor  # (N, 3)
-    joints: Tensor  # (N, 22, 3)
-    fps: float
 
 
 def _male_rest() -> Tensor:
@@ -57,33 +48,17 @@ def heading(rot: Tensor) -> Tensor:
     return torch.atan2(f[..., 1], f[..., 0])
 
 
-def yaw_matrix(angle: Tensor) -> Tensor:
-    """(...,) radians -> (..., 3, 3) rotation about world Z."""
-    c, s = torch.cos(angle), torch.sin(angle)
-    o, z = torch.ones_like(angle), torch.zeros_like(angle)
-    return torch.stack([c, -s, z, s, c, z, z, z, o], -1).reshape(angle.shape + (3, 3))
-
-
 def head_heading(sparse: Tensor) -> Tensor:
     """(N, 54) -> (N,) heading of the tracked head."""
     return heading(sixd_to_matrix(sparse[..., 0:6]))
 
 
-def project_to_rotation(m: Tensor) -> Tensor:
-    """Nearest rotation matrix (Frobenius) to each (..., 3, 3): the chordal mean of summed rotations."""
-    u, _, vh = torch.linalg.svd(m.double())
-    d = torch.linalg.det(u @ vh)
-    fix = torch.ones(m.shape[:-2] + (3,), dtype=torch.float64)
-    fix[..., 2] = d
-    return (u * fix.unsqueeze(-2)) @ vh
-
-
-def _finish(local_rot: Tensor, sparse: Tensor, fps: float, rest: Tensor) -> Prediction:
+def _finish(local_rot: Tensor, sparse: Tensor, fps: float, rest: Tensor) -> Motion:
     local_rot = local_rot.to(sparse.dtype)
     rest = rest.to(sparse.dtype)
     trans = features.root_from_head(local_rot, features.head_position(sparse), rest)
     joints, _ = skeleton.forward_kinematics(local_rot, trans, rest)
-    return Prediction(local_rot=local_rot, trans=trans, joints=joints, fps=fps)
+    return Motion(local_rot, trans, fps, source="baseline", joints=joints)
 
 
 def _check_sparse(sparse: Tensor) -> Tensor:
@@ -120,11 +95,12 @@ class MeanPoseBaseline:
             total[1:] += rot[:, 1:].sum(0)
             count += rot.shape[0]
         if count == 0:
-            raise ValueError("mean_pose: no training frames")
-        return cls(project_to_rotation(total / count).float(), fps=fps, rest=rest)
+            raise InputError("mean_pose: no training frames")
+        mean, _ = project_to_rotation((total / count).numpy())  # the chordal mean
+        return cls(torch.from_numpy(mean).float(), fps=fps, rest=rest)
 
-    def run(self, sparse: Tensor, **_: object) -> Prediction:
-        """Sparse (N, 54) -> Prediction; extra keyword arguments (steps, seed, ...) are ignored."""
+    def run(self, sparse: Tensor, **_: object) -> Motion:
+        """Sparse (N, 54) -> Motion; extra keyword arguments (steps, seed, ...) are ignored."""
         sparse = _check_sparse(sparse)
         n = sparse.shape[0]
         local = self.local_rot.to(sparse.dtype).expand(n, -1, -1, -1).clone()
@@ -138,7 +114,7 @@ class MeanPoseBaseline:
     def load(cls, path: str | Path) -> "MeanPoseBaseline":
         with np.load(path, allow_pickle=False) as z:
             if str(z["kind"]) != cls.name:
-                raise ValueError(f"{path}: not a {cls.name} baseline")
+                raise InputError(f"{path}: not a {cls.name} baseline")
             return cls(torch.from_numpy(z["local_rot"]), fps=float(z["fps"]))
 
 
@@ -213,7 +189,7 @@ class NearestWindowBaseline:
             quats.append(matrix_to_quaternion(rot))
             offset += n
         if not feats:
-            raise ValueError(f"nearest: no training motion has {window} frames")
+            raise InputError(f"nearest: no training motion has {window} frames")
         return cls(torch.cat(feats), torch.cat(heads), torch.cat(quats), torch.cat(starts), window, step, fps, rest)
 
     def nearest(self, query: Tensor) -> Tensor:
@@ -224,8 +200,8 @@ class NearestWindowBaseline:
             out.append(d.argmin(dim=1))
         return torch.cat(out)
 
-    def run(self, sparse: Tensor, **_: object) -> Prediction:
-        """Sparse (N, 54) -> Prediction; extra keyword arguments (steps, seed, ...) are ignored."""
+    def run(self, sparse: Tensor, **_: object) -> Motion:
+        """Sparse (N, 54) -> Motion; extra keyword arguments (steps, seed, ...) are ignored."""
         sparse = _check_sparse(sparse)
         n, w = sparse.shape[0], self.window
         pad = max(0, w - n)
@@ -253,7 +229,7 @@ class NearestWindowBaseline:
     def load(cls, path: str | Path) -> "NearestWindowBaseline":
         with np.load(path, allow_pickle=False) as z:
             if str(z["kind"]) != cls.name:
-                raise ValueError(f"{path}: not a {cls.name} baseline")
+                raise InputError(f"{path}: not a {cls.name} baseline")
             window, step = (int(v) for v in z["params"])
             return cls(torch.from_numpy(z["feats"]), torch.from_numpy(z["headings"]), torch.from_numpy(z["quats"]),
                        torch.from_numpy(z["starts"]), window, step, float(z["fps"]))
@@ -265,7 +241,7 @@ BASELINES = {"mean_pose": MeanPoseBaseline, "nearest": NearestWindowBaseline}
 def fit_baseline(name: str, motions: Iterable[Motion], **kwargs: object):
     """Fit the baseline called ``name`` (one of :data:`NAMES`) on training motions."""
     if name not in BASELINES:
-        raise ValueError(f"unknown baseline {name!r}; choose from {NAMES}")
+        raise OptionError(f"unknown baseline {name!r}; choose from {NAMES}")
     return BASELINES[name].fit(motions, **kwargs)
 
 
@@ -274,9 +250,9 @@ def load_baseline(path: str | Path):
     with np.load(path, allow_pickle=False) as z:
         kind = str(z["kind"])
     if kind not in BASELINES:
-        raise ValueError(f"{path}: unknown baseline kind {kind!r}")
+        raise InputError(f"{path}: unknown baseline kind {kind!r}")
     return BASELINES[kind].load(path)
 
 
-__all__ = ["Prediction", "MeanPoseBaseline", "NearestWindowBaseline", "fit_baseline", "load_baseline",
-           "NAMES", "heading", "yaw_matrix", "head_heading", "window_features", "agrol_windows"]
+__all__ = ["MeanPoseBaseline", "NearestWindowBaseline", "fit_baseline", "load_baseline",
+           "NAMES", "heading", "head_heading", "window_features", "agrol_windows"]

@@ -13,6 +13,7 @@ clipped, so everything above vmax shows the top colour.
 from __future__ import annotations
 
 import numpy as np
+from ..errors import OptionError
 
 DEFAULT_NAME = "viridis"
 DEFAULT_RANGE_CM = (0.0, 15.0)
@@ -51,13 +52,13 @@ def table(name: str = DEFAULT_NAME) -> np.ndarray:
     try:
         return np.asarray(MAPS[name.lower()], dtype=np.float64)
     except KeyError:
-        raise ValueError(f"unknown colour map {name!r} (choose from {', '.join(MAPS)})") from None
+        raise OptionError(f"unknown colour map {name!r} (choose from {', '.join(MAPS)})") from None
 
 
 def normalise(values: np.ndarray, vmin: float, vmax: float) -> np.ndarray:
     """Values -> [0, 1] by the range, clipped; NaN counts as the bottom."""
     if not vmax > vmin:
-        raise ValueError(f"colour range needs max > min, got {vmin} .. {vmax}")
+        raise OptionError(f"colour range needs max > min, got {vmin} .. {vmax}")
     t = (np.asarray(values, dtype=np.float64) - vmin) / (vmax - vmin)
     return np.clip(np.nan_to_num(t, nan=0.0), 0.0, 1.0)
 

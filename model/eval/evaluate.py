@@ -27,6 +27,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
+from ..errors import InputError, OptionError
 from ..body import features
 from . import metrics
 from ..body import skeleton
@@ -44,7 +45,7 @@ class Method(Protocol):
 
 
 @dataclass
-class Take:
+class TakeRef:
     """One ground-truth take to evaluate, loaded lazily so a bad file only fails itself."""
 
     name: str
@@ -68,11 +69,11 @@ def _rest() -> Tensor:
 def _check_pair(recon: Any, gt: Motion) -> None:
     n = gt.num_frames
     if tuple(recon.local_rot.shape) != (n, skeleton.NUM_JOINTS, 3, 3) or tuple(recon.trans.shape) != (n, 3):
-        raise ValueError(f"{gt.source or 'take'}: reconstruction has {tuple(recon.local_rot.shape)} rotations / "
+        raise InputError(f"{gt.source or 'take'}: reconstruction has {tuple(recon.local_rot.shape)} rotations / "
                          f"{tuple(recon.trans.shape)} translations for {n} ground-truth frames")
     fps = getattr(recon, "fps", gt.fps)
     if abs(float(fps) - float(gt.fps)) > 1e-6:
-        raise ValueError(f"{gt.source or 'take'}: reconstruction at {fps} fps, ground truth at {gt.fps} fps")
+        raise InputError(f"{gt.source or 'take'}: reconstruction at {fps} fps, ground truth at {gt.fps} fps")
 
 
 def _positions(recon: Any, gt: Motion, rest: Tensor) -> tuple[Tensor, Tensor]:
@@ -113,13 +114,13 @@ def reconstruct(method: Method, gt_motion: Motion, *, steps: int | None = None, 
                 **run_kwargs: Any) -> Any:
     """Run ``method`` on the sparse input of ``gt_motion`` (which must be at the method's fps)."""
     if abs(float(method.fps) - float(gt_motion.fps)) > 1e-6:
-        raise ValueError(f"{gt_motion.source or 'take'} is at {gt_motion.fps} fps, the method wants {method.fps}")
+        raise InputError(f"{gt_motion.source or 'take'} is at {gt_motion.fps} fps, the method wants {method.fps}")
     kwargs = {k: v for k, v in run_kwargs.items() if v is not None}
     with torch.no_grad():
         return method.run(sparse_input(gt_motion), steps=steps, seed=seed, **kwargs)
 
 
-def evaluate_takes(method: Method, takes: Iterable[Take], *, steps: int | None = None, seed: int = 0,
+def evaluate_takes(method: Method, takes: Iterable[TakeRef], *, steps: int | None = None, seed: int = 0,
                    progress: bool = True, desc: str = "evaluate", log: Callable[[str], None] | None = None,
                    **run_kwargs: Any) -> EvalResult:
     """Reconstruct and score every take; failures are logged and skipped."""
@@ -160,18 +161,18 @@ def _progress(items: Sequence[Any], desc: str, enabled: bool) -> Any:
 
 # ----------------------------------------------------------------------------------------------- data
 
-def file_takes(paths: Sequence[str | Path], *, joint_map: Any = None, fps: float = 60.0) -> list[Take]:
+def file_takes(paths: Sequence[str | Path], *, joint_map: Any = None, fps: float = 60.0) -> list[TakeRef]:
     """Takes for AMASS .npz / BVH files and folders (through ``model.motion_io``)."""
     from ..mocap import io as motion_io
 
     files = motion_io.iter_motion_files([Path(p) for p in paths])
-    return [Take(str(f), (lambda f=f: motion_io.load_motion(f, joint_map=joint_map, fps=fps))) for f in files]
+    return [TakeRef(str(f), (lambda f=f: motion_io.load_motion(f, joint_map=joint_map, fps=fps))) for f in files]
 
 
 DEFAULT_CACHE = Path("~/.cache/mmd-data/cache")  # python -m model.corpus.dataset --cache default
 
 
-def split_takes(split: str, *, cache: str | Path | None = None, fps: float = 60.0) -> list[Take]:
+def split_takes(split: str, *, cache: str | Path | None = None, fps: float = 60.0) -> list[TakeRef]:
     """Takes of a Bandai split from the ``model.dataset`` cache, each loaded only when evaluated."""
     from ..corpus import dataset
 
@@ -189,13 +190,13 @@ def split_takes(split: str, *, cache: str | Path | None = None, fps: float = 60.
             m = resample_motion(m, fps)
         return m
 
-    return [Take(f"bandai:{stem}", (lambda s=stem: load(s))) for stem in dataset.read_split(split)]
+    return [TakeRef(f"bandai:{stem}", (lambda s=stem: load(s))) for stem in dataset.read_split(split)]
 
 
 def resolve_data(specs: Sequence[str], *, split: str = "test", joint_map: Any = None,
-                 fps: float = 60.0, cache: str | Path | None = None) -> list[Take]:
+                 fps: float = 60.0, cache: str | Path | None = None) -> list[TakeRef]:
     """``--data`` values -> takes: ``bandai[:SPLIT]`` for a cached split, anything else a file/folder."""
-    takes: list[Take] = []
+    takes: list[TakeRef] = []
     paths: list[str] = []
     for spec in specs:
         if spec == "bandai" or spec.startswith("bandai:"):
@@ -233,7 +234,7 @@ def build_baseline(name: str, *, cache: str | Path | None = None, train: Sequenc
     if cache is not None and Path(cache).is_file():
         b = baselines.load_baseline(cache)
         if b.name != name:
-            raise ValueError(f"{cache} holds a {b.name} baseline, not {name}")
+            raise OptionError(f"{cache} holds a {b.name} baseline, not {name}")
         return b
     takes = resolve_data(list(train), split="train", joint_map=joint_map, fps=fps, cache=data_cache)
 

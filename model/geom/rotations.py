@@ -142,6 +142,11 @@ def euler_to_matrix(angles_deg: Tensor, order: str) -> Tensor:
     return out
 
 
+def yaw_matrix(angle: Tensor) -> Tensor:
+    """(...,) radians -> (..., 3, 3) rotations about world Z (the vertical axis of the Z-up world)."""
+    return _axis_matrix(angle, "Z")
+
+
 def _axis_matrix(a: Tensor, axis: str) -> Tensor:
     c, s = torch.cos(a), torch.sin(a)
     o, z = torch.ones_like(a), torch.zeros_like(a)
@@ -154,20 +159,3 @@ def _axis_matrix(a: Tensor, axis: str) -> Tensor:
     else:
         raise ValueError(f"unknown rotation axis {axis!r}")
     return torch.stack(rows, -1).reshape(a.shape + (3, 3))
-
-
-def rotation_between(u: Tensor, v: Tensor) -> Tensor:
-    """Smallest rotation matrix taking direction u to direction v (both (..., 3), any length)."""
-    u = F.normalize(u, dim=-1)
-    v = F.normalize(v, dim=-1)
-    axis = torch.cross(u, v, dim=-1)
-    s = axis.norm(dim=-1, keepdim=True)
-    c = (u * v).sum(-1, keepdim=True)
-    angle = torch.atan2(s, c)
-    # antiparallel: pick any axis orthogonal to u
-    anti = (s < 1e-8) & (c < 0)
-    ref = torch.where(u[..., :1].abs() < 0.9, torch.tensor([1.0, 0, 0], dtype=u.dtype, device=u.device).expand_as(u),
-                      torch.tensor([0, 1.0, 0], dtype=u.dtype, device=u.device).expand_as(u))
-    alt = F.normalize(torch.cross(u, ref, dim=-1), dim=-1)
-    axis = torch.where(anti, alt, axis / s.clamp_min(1e-12))
-    return axis_angle_to_matrix(axis * angle)

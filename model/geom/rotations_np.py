@@ -8,8 +8,8 @@ The same conventions as model/rotations.py (the torch version the network uses):
   means R = Rz(a0) @ Rx(a1) @ Ry(a2) with a_i = angles[..., i];
 - every function takes any leading batch shape.
 
-Numpy only: model/tracking_formats.py, model/tracking.py and model/bvh.py import this, and the first
-two must import inside Blender where torch may be missing.
+Numpy only: model/tracking/formats.py, model/tracking/recording.py and model/mocap/bvh.py import this,
+and the first two must import inside Blender where torch may be missing.
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ import numpy as np
 _AXES = "XYZ"
 
 __all__ = ["axis_rotation", "euler_to_matrix", "matrix_to_euler", "quat_to_matrix", "matrix_to_quat",
-           "quat_slerp"]
+           "quat_slerp", "project_to_rotation", "rotation_between"]
 
 
 def _axis_index(axis: str) -> int:
@@ -146,3 +146,45 @@ def quat_slerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
     s = np.sinc(theta / np.pi)
     q = ((1.0 - t) * np.sinc((1.0 - t) * theta / np.pi) * a + t * np.sinc(t * theta / np.pi) * b) / s
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def project_to_rotation(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest rotation (Frobenius norm; the polar factor) to each (..., 3, 3) matrix, and how far it was.
+
+    Returns (R (..., 3, 3), residual (...,)) with residual the largest |singular value - 1|, i.e. how
+    much scale or shear was removed. Where the nearest orthogonal matrix is a reflection (det < 0), the
+    singular vector of the smallest singular value is flipped, giving the nearest proper rotation. Also
+    the chordal mean of rotations: project their sum.
+    """
+    m = np.asarray(m, dtype=np.float64)
+    u, s, vt = np.linalg.svd(m)
+    d = np.where(np.linalg.det(u @ vt) < 0, -1.0, 1.0)
+    u[..., :, -1] *= d[..., None]
+    return u @ vt, np.max(np.abs(s - 1.0), axis=-1)
+
+
+def rotation_between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Smallest rotation (..., 3, 3) taking direction u to direction v (both (..., 3), any length).
+
+    Antiparallel directions give a half turn about an axis perpendicular to u; a zero-length input
+    gives the identity.
+    """
+    u = np.asarray(u, dtype=np.float64)
+    v = np.asarray(v, dtype=np.float64)
+    u = u / np.maximum(np.linalg.norm(u, axis=-1, keepdims=True), 1e-12)
+    v = v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+    axis = np.cross(u, v)
+    s = np.linalg.norm(axis, axis=-1, keepdims=True)  # sin of the angle
+    c = np.sum(u * v, axis=-1, keepdims=True)          # cos of the angle
+    ref = np.where(np.abs(u[..., :1]) < 0.9, np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
+    alt = np.cross(u, ref)
+    alt = alt / np.maximum(np.linalg.norm(alt, axis=-1, keepdims=True), 1e-12)
+    # nearly antiparallel: the cross product's direction is mostly rounding error (about 1e-16 / sin),
+    # so take an exact half turn about a perpendicular axis instead (off by at most the 1e-9 rad left)
+    anti = (s <= 1e-9) & (c < 0)
+    k = np.where(anti, alt, np.where(s > 1e-12, axis / np.maximum(s, 1e-12), 0.0))
+    s = np.where(anti, 0.0, s)
+    c = np.where(anti, -1.0, c)
+    kx = _skew(k)
+    # Rodrigues with sin = s, cos = c: I + sin [k]x + (1 - cos) [k]x^2
+    return np.eye(3) + s[..., None] * kx + (1.0 - c)[..., None] * (kx @ kx)

@@ -75,7 +75,7 @@ class BVH:
         try:
             return self.names.index(name)
         except ValueError:
-            raise KeyError(f"{self.source or 'bvh'}: no joint named {name!r}") from None
+            raise BVHError(f"{self.source or 'bvh'}: no joint named {name!r}") from None
 
     def children(self, j: int) -> list[int]:
         """Indices of the joints whose parent is j."""
@@ -400,7 +400,7 @@ def format_bvh(bvh: BVH, precision: int = 6) -> str:
 
     for r in [i for i, p in enumerate(bvh.parents) if p < 0]:
         joint(r, 0)
-    out += ["MOTION", f"Frames: {bvh.num_frames}", f"Frame Time: {bvh.frame_time:.7g}"]
+    out += ["MOTION", f"Frames: {bvh.num_frames}", f"Frame Time: {float(bvh.frame_time)!r}"]  # exact: the rate reads back unchanged
     values = local_to_channels(bvh, file_order(bvh))
     row_fmt = " ".join([fmt] * values.shape[1])
     out += [row_fmt.format(*row) for row in values.tolist()]

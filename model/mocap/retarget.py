@@ -73,6 +73,8 @@ from ..body import skeleton
 from .bvh import BVH, forward_kinematics, read_bvh, rest_positions
 from ..body.motion import Motion
 from ..errors import JointMapError, MotionFormatError
+from ..geom.frames import Y_UP_TO_Z_UP  # BVH's Y-up axes -> the AMASS Z-up world
+from ..geom.rotations_np import project_to_rotation, rotation_between
 
 SMPL = skeleton.JOINT_NAMES
 J = {n: i for i, n in enumerate(SMPL)}
@@ -85,8 +87,6 @@ REQUIRED = ("pelvis", "left_hip", "right_hip", "left_knee", "right_knee", "left_
 MAIN_CHILD = {3: 6, 6: 9, 9: 12, 12: 15, 1: 4, 2: 5, 4: 7, 5: 8, 7: 10, 8: 11,
               13: 16, 14: 17, 16: 18, 17: 19, 18: 20, 19: 21}
 SPINE_CHAIN = (0, 3, 6, 9, 12, 15)
-# Y-up (BVH) -> Z-up (AMASS): +90 degrees about X
-Y_TO_Z = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001, "inch": 0.0254}
 FALLBACK_WEIGHT = 1e-3
 # joints calibrated from anatomical cues in the take (their cue is rigid with the bone); all other
@@ -219,31 +219,6 @@ def _frame(p: np.ndarray, s: np.ndarray) -> np.ndarray:
     return np.stack([x, y, z], -1)
 
 
-def _swing(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Smallest rotation (..., 3, 3) taking direction u to direction v."""
-    u, v = _unit(u), _unit(v)
-    axis = np.cross(u, v)
-    s = np.linalg.norm(axis, axis=-1, keepdims=True)
-    c = np.sum(u * v, -1, keepdims=True)
-    # antiparallel: any axis orthogonal to u
-    ref = np.where(np.abs(u[..., :1]) < 0.9, np.array([1.0, 0, 0]), np.array([0, 1.0, 0]))
-    alt = _unit(np.cross(u, ref))
-    k = np.where(s > 1e-9, axis / np.maximum(s, 1e-12), np.where(c < 0, alt, 0.0))
-    ang = np.arctan2(s, c)[..., 0]
-    kx = np.zeros(k.shape[:-1] + (3, 3))
-    kx[..., 0, 1], kx[..., 0, 2] = -k[..., 2], k[..., 1]
-    kx[..., 1, 0], kx[..., 1, 2] = k[..., 2], -k[..., 0]
-    kx[..., 2, 0], kx[..., 2, 1] = -k[..., 1], k[..., 0]
-    sa, ca = np.sin(ang)[..., None, None], np.cos(ang)[..., None, None]
-    return np.eye(3) + sa * kx + (1 - ca) * (kx @ kx)
-
-
-def _project_so3(m: np.ndarray) -> np.ndarray:
-    u, _, vt = np.linalg.svd(m)
-    d = np.sign(np.linalg.det(u @ vt))
-    return u @ np.diag([1.0, 1.0, d]) @ vt
-
-
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Angle between direction arrays (..., 3) in degrees."""
     c = np.sum(_unit(a) * _unit(b), -1)
@@ -335,7 +310,7 @@ def _rest_calibration(idx: dict[int, int], rest: np.ndarray, rest_src: np.ndarra
             continue
         k, p_nat, p = ch
         primary[j] = (p_nat, p)
-        calib[j] = _swing(p_nat, rest_src[idx[k]] - rest_src[idx[j]])
+        calib[j] = rotation_between(p_nat, rest_src[idx[k]] - rest_src[idx[j]])
         rule[j] = "rest"
 
 
@@ -359,7 +334,7 @@ def _weighted_mean_rotation(samples: list[tuple[np.ndarray, np.ndarray]]) -> tup
         total += float(w.sum())
     if total <= 0:
         raise MotionFormatError("calibration has no usable frames")
-    mean = _project_so3(acc / total)
+    mean, _ = project_to_rotation(acc / total)
     spread = sum(float(np.sum(w * _rot_angle_deg(np.swapaxes(r, -1, -2) @ mean))) for r, w in samples) / total
     return mean, spread
 
@@ -404,8 +379,8 @@ def _retarget_arrays(bvh: BVH, joint_map, units, scale_root: bool, swing_fix: bo
     rest = skeleton.rest_joints("male", dtype=torch.float64).numpy()
 
     pos_src, rot_src = forward_kinematics(bvh)
-    pos = np.einsum("ab,njb->nja", Y_TO_Z, pos_src) * mpu          # world metres, Z-up
-    rot = np.einsum("ab,njbc->njac", Y_TO_Z, rot_src)               # world orientations
+    pos = np.einsum("ab,njb->nja", Y_UP_TO_Z_UP, pos_src) * mpu    # world metres, Z-up
+    rot = np.einsum("ab,njbc->njac", Y_UP_TO_Z_UP, rot_src)         # world orientations
     n = bvh.num_frames
     leg_src = _source_leg_length(pos, idx)
     leg_smpl = _smpl_leg_length(rest)
@@ -503,7 +478,7 @@ def _retarget_arrays(bvh: BVH, joint_map, units, scale_root: bool, swing_fix: bo
         if u_src is None:
             calib[j] = calib[a]
         else:
-            calib[j] = _swing(calib[a] @ v_nat, u_src) @ calib[a]
+            calib[j] = rotation_between(calib[a] @ v_nat, u_src) @ calib[a]
         spread[j] = 0.0
         rule[j] = f"rig<{SMPL[a]}"
 
@@ -515,7 +490,7 @@ def _retarget_arrays(bvh: BVH, joint_map, units, scale_root: bool, swing_fix: bo
             if swing_fix and j in primary:
                 p_nat, p = primary[j]
                 cur = gj @ p_nat
-                gj = _swing(cur, p) @ gj
+                gj = rotation_between(cur, p) @ gj
             glob[:, j] = gj
         else:
             glob[:, j] = glob[:, skeleton.PARENTS[j]]

@@ -14,6 +14,7 @@ import math
 from typing import Callable
 
 import torch
+from ..errors import OptionError
 
 Tensor = torch.Tensor
 Denoiser = Callable[[Tensor, Tensor, Tensor], Tensor]  # (x_t, t, sparse) -> x0
@@ -31,7 +32,7 @@ def cosine_alphas_cumprod(num_steps: int = NUM_TIMESTEPS, s: float = 0.008, max_
 def respaced_timesteps(k: int, num_steps: int = NUM_TIMESTEPS) -> list[int]:
     """K evenly spaced timesteps, descending, ending at 0: k=5 -> [800, 600, 400, 200, 0]."""
     if not 1 <= k <= num_steps:
-        raise ValueError(f"sampling steps must be in 1..{num_steps}, got {k}")
+        raise OptionError(f"sampling steps must be in 1..{num_steps}, got {k}")
     return sorted({round(i * num_steps / k) for i in range(k)}, reverse=True)
 
 
@@ -51,7 +52,7 @@ class Diffusion:
         if mode == "uniform":
             return torch.randint(0, self.num_steps, (b,), generator=generator)
         if mode != "sampler":
-            raise ValueError(f"timestep mode must be 'uniform' or 'sampler', got {mode!r}")
+            raise OptionError(f"timestep mode must be 'uniform' or 'sampler', got {mode!r}")
         ts = torch.tensor(respaced_timesteps(sampler_steps, self.num_steps))
         t = ts[torch.randint(0, len(ts), (b,), generator=generator)]
         if spread:
@@ -81,7 +82,7 @@ class Diffusion:
         noise of every step (so each window's randomness can be fixed independently of batching).
         """
         if sampler not in ("ddpm", "ddim"):
-            raise ValueError(f"sampler must be 'ddpm' or 'ddim', got {sampler!r}")
+            raise OptionError(f"sampler must be 'ddpm' or 'ddim', got {sampler!r}")
         ts = respaced_timesteps(steps, self.num_steps)
         b, T = sparse.shape[:2]
         shape = (b, T, pose_dim)

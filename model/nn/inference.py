@@ -9,13 +9,14 @@ does not depend on the batch size or device order.
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 import torch
 
+from ..errors import InputError, OptionError
 from ..body import features
+from ..body.motion import Motion
 from ..body import skeleton
 from .diffusion import Diffusion
 from .network import ModelConfig, build_denoiser, named_config
@@ -28,14 +29,6 @@ class Cancelled(Exception):
     """Raised by Reconstructor.run when its cancel event is set."""
 
 
-@dataclass
-class Reconstruction:
-    local_rot: Tensor  # (N, 22, 3, 3)
-    trans: Tensor      # (N, 3)
-    joints: Tensor     # (N, 22, 3) global joint positions
-    fps: float
-
-
 def available_devices() -> list[str]:
     devs = ["cpu"]
     if torch.cuda.is_available():
@@ -43,14 +36,19 @@ def available_devices() -> list[str]:
     return devs
 
 
-def resolve_device(device: str) -> str:
-    if device == "auto":
+def resolve_device(device: str | None = "auto") -> str:
+    """The one device resolver: 'auto' (also '', 'prefs', any case) -> 'cuda' when torch sees a GPU, else
+    'cpu'; 'cpu', 'cuda', 'cuda:N' are checked against what is available here (OptionError if not)."""
+    d = (device or "auto").strip().lower()
+    if d in ("auto", "prefs"):
         return "cuda" if torch.cuda.is_available() else "cpu"
-    if device not in ("cpu", "cuda"):
-        raise ValueError(f"device must be auto, cpu or cuda, got {device!r}")
-    if device == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError("CUDA was requested but torch sees no CUDA device")
-    return device
+    if d == "cpu":
+        return d
+    if d == "cuda" or (d.startswith("cuda:") and d[5:].isdigit()):
+        if not torch.cuda.is_available() or (d != "cuda" and int(d[5:]) >= torch.cuda.device_count()):
+            raise OptionError(f"device {device!r} is not available here (available: {', '.join(available_devices())})")
+        return d
+    raise OptionError(f"device must be auto, cpu or cuda, got {device!r}")
 
 
 class Reconstructor:
@@ -98,20 +96,20 @@ class Reconstructor:
     def run(self, sparse: Tensor, *, steps: int | None = None, seed: int = 0, overlap: int | None = None,
             sampler: str = "ddpm", batch_windows: int = 16,
             progress: Callable[[int, int], None] | None = None,
-            cancel: threading.Event | None = None) -> Reconstruction:
-        """sparse (N, 54) at 60 fps -> Reconstruction with N frames."""
+            cancel: threading.Event | None = None) -> Motion:
+        """sparse (N, 54) at 60 fps -> Motion with N frames (joint positions included)."""
         if sparse.dim() != 2 or sparse.shape[1] != features.SPARSE_DIM:
-            raise ValueError(f"sparse input must be (N, {features.SPARSE_DIM}), got {tuple(sparse.shape)}")
+            raise InputError(f"sparse input must be (N, {features.SPARSE_DIM}), got {tuple(sparse.shape)}")
         n = sparse.shape[0]
         if n < 1:
-            raise ValueError("sparse input has no frames")
+            raise InputError("sparse input has no frames")
         if not torch.isfinite(sparse).all():
-            raise ValueError("sparse input contains NaN or infinite values")
+            raise InputError("sparse input contains NaN or infinite values")
         T = self.cfg.window
         steps = steps or self.cfg.steps
         overlap = T // 6 if overlap is None else int(overlap)
         if not 0 <= overlap < T:
-            raise ValueError(f"overlap must be in 0..{T - 1} frames, got {overlap}")
+            raise OptionError(f"overlap must be in 0..{T - 1} frames, got {overlap}")
         sparse = sparse.float()
         pad = max(0, T - n)
         if pad:
@@ -159,7 +157,7 @@ class Reconstructor:
         g = torch.Generator().manual_seed(int(seed) * 1_000_003 + index)
         return torch.randn(steps, self.cfg.window, features.POSE_DIM, generator=g)
 
-    def _finish(self, pose6d: Tensor, sparse: Tensor, chunk: int = 20000) -> Reconstruction:
+    def _finish(self, pose6d: Tensor, sparse: Tensor, chunk: int = 20000) -> Motion:
         n = pose6d.shape[0]
         local = torch.empty(n, skeleton.NUM_JOINTS, 3, 3)
         trans = torch.empty(n, 3)
@@ -171,4 +169,4 @@ class Reconstructor:
             tr = features.root_from_head(lr, head[a:b], self.rest)
             local[a:b], trans[a:b] = lr, tr
             joints[a:b] = skeleton.forward_kinematics(lr, tr, self.rest)[0]
-        return Reconstruction(local, trans, joints, self.fps)
+        return Motion(local, trans, self.fps, source="mmd", joints=joints)

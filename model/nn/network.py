@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import os
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 
@@ -41,6 +40,7 @@ class ModelConfig:
     mlp_layers: int = 1                    # feature-mapping MLP blocks before the U-shape
     steps: int = 5                         # sampling steps
     scan_path: str = "auto"
+    fused: bool = True                     # allow the fused no-grad inference forward (below)
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
@@ -61,29 +61,33 @@ def agrol_config(**overrides) -> ModelConfig:
 # ----------------------------------------------------------------------------- inference fast path
 
 # Without autograd, MambaLayer/MambaModule run a fused forward (same parameters, same outputs to float
-# rounding; tests/test_network_fast.py): on the CPU, per module, the compiled kernels of scan_cpu do the
+# rounding; tests/nn/test_network_fast.py): on the CPU, per module, the compiled kernels of scan_cpu do the
 # residual + RMSNorm of both directions in one pass, conv+SiLU in one, and dt_proj+softplus, the scan,
 # the D skip and the SiLU(z) gate in one, with no tensor flips (direction 1 runs backwards in time
 # inside the kernels) and one matmul for both out_projs and their sum; float32 or bf16 autocast. On
-# CUDA with mamba_ssm: its fused selective_scan_fn, one call per direction. MMD_NO_FUSED=1 or
-# fused_inference(False) selects the plain-torch forward (the training path) everywhere.
-_FUSED = {"enabled": not os.environ.get("MMD_NO_FUSED")}
+# CUDA with mamba_ssm: its fused selective_scan_fn, one call per direction. The one switch is
+# per model: ModelConfig.fused (constructor) or fused_inference(model, False) (temporarily) selects the
+# plain-torch forward (the training path).
 
 
 @contextlib.contextmanager
-def fused_inference(enabled: bool) -> Iterator[None]:
-    """Temporarily allow (True) or forbid (False) the fused no-grad forward."""
-    prev = _FUSED["enabled"]
-    _FUSED["enabled"] = bool(enabled)
+def fused_inference(model: nn.Module, enabled: bool) -> Iterator[None]:
+    """Temporarily allow (True) or forbid (False) the fused no-grad forward in every Mamba layer of model."""
+    layers = [m for m in model.modules() if isinstance(m, MambaLayer)]
+    prev = [m.fused for m in layers]
+    for m in layers:
+        m.fused = bool(enabled)
     try:
         yield
     finally:
-        _FUSED["enabled"] = prev
+        for m, p in zip(layers, prev):
+            m.fused = p
 
 
-def _fused_mode(x: Tensor, scan_path: str, N: int) -> str | None:
-    """'cpu' / 'cuda' when the fused no-grad forward applies to x, else None."""
-    if not _FUSED["enabled"] or torch.is_grad_enabled():
+def _fused_mode(x: Tensor, layer: "MambaLayer") -> str | None:
+    """'cpu' / 'cuda' when the layer's fused no-grad forward applies to x, else None."""
+    scan_path, N = layer.scan_path, layer.N
+    if not layer.fused or torch.is_grad_enabled():
         return None
     if x.device.type == "cpu":
         ok = scan_path in ("auto", "fast", "kernel") and scan_cpu.fused_usable(x, N)
@@ -142,9 +146,10 @@ class MambaLayer(nn.Module):
     """
 
     def __init__(self, d_model: int, groups: int, d_state: int = 16, expand: int = 2, d_conv: int = 4,
-                 scan_path: str = "auto"):
+                 scan_path: str = "auto", fused: bool = True):
         super().__init__()
         self.G, self.d_model, self.N = groups, d_model, d_state
+        self.fused = fused
         self.E = expand * d_model
         self.R = math.ceil(d_model / 16)
         self.scan_path = scan_path
@@ -168,7 +173,7 @@ class MambaLayer(nn.Module):
         With ``flip_inside`` the groups g > 0 come and go in the original time order and the layer
         treats them as time-flipped itself: the same result as flipping them before and after.
         """
-        mode = _fused_mode(u, self.scan_path, self.N)
+        mode = _fused_mode(u, self)
         if mode == "cpu":
             return self._forward_fused_cpu(u, 1 if flip_inside else self.G, sum_groups=False)
         if flip_inside and self.G > 1:
@@ -254,12 +259,12 @@ class MambaModule(nn.Module):
         self.G = groups
         self.emb_fc = GroupedLinear(groups, emb_dim, d_model)
         self.norm = RMSNorm(groups, d_model)
-        self.mixer = MambaLayer(d_model, groups, cfg.d_state, cfg.expand, cfg.d_conv, cfg.scan_path)
+        self.mixer = MambaLayer(d_model, groups, cfg.d_state, cfg.expand, cfg.d_conv, cfg.scan_path, cfg.fused)
 
     def forward(self, h: Tensor, r: Tensor | None, emb: Tensor) -> tuple[Tensor, Tensor]:
         """h, r: (B, L, d); emb: (B, 1, emb_dim) -> new (h, r)."""
         e = self.emb_fc(F.silu(emb).unsqueeze(0).expand(self.G, *emb.shape))  # (G, B, 1, d)
-        if _fused_mode(h, self.mixer.scan_path, self.mixer.N) == "cpu":
+        if _fused_mode(h, self.mixer) == "cpu":
             return self._forward_fused_cpu(h, r, e)
         hg = h.unsqueeze(0) + e                                               # (G, B, L, d)
         rg = hg if r is None else r.unsqueeze(0) + hg

@@ -13,6 +13,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, safe_open, save_file
 
+from ..errors import WeightsError
 from .network import ModelConfig, build_denoiser
 from ..paths import ASSETS_DIR
 
@@ -53,7 +54,7 @@ def read_info(path: str | Path) -> dict:
     with safe_open(str(path), framework="pt") as f:
         md = f.metadata() or {}
     if "mmd" not in md:
-        raise ValueError(f"{path}: not an MMD weights file (no 'mmd' metadata)")
+        raise WeightsError(f"{path}: not an MMD weights file (no 'mmd' metadata)")
     return json.loads(md["mmd"])
 
 
@@ -68,6 +69,6 @@ def load_weights(path: str | Path | None = None, device: str = "cpu") -> Checkpo
     model = build_denoiser(cfg)
     missing, unexpected = model.load_state_dict(tensors, strict=False)
     if missing or unexpected:
-        raise ValueError(f"{path}: weights do not match config {cfg.arch} (missing {missing[:3]}, unexpected {unexpected[:3]})")
+        raise WeightsError(f"{path}: weights do not match config {cfg.arch} (missing {missing[:3]}, unexpected {unexpected[:3]})")
     model.to(device).eval()
     return Checkpoint(model, cfg, mean.to(device), std.to(device), info.get("meta", {}))

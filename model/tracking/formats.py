@@ -13,7 +13,7 @@ and the file line of each sample (for error messages). Supported:
   sample: time, device, px, py, pz, qx, qy, qz, qw), or any layout through an explicit ``mapping``;
 - JSON Lines (or one JSON array) of frames: ``{"time": t, "head": {"position": [x,y,z], "rotation":
   [x,y,z,w]}, ...}`` and the OpenVR ``mDeviceToAbsoluteTracking`` 3x4 row-major matrix form;
-- BVH whose joints are the tracked devices (``bvh_devices`` / ``write_bvh``).
+- BVH whose joints are the tracked devices (``bvh_devices`` / ``devices_bvh``, written by model/mocap/bvh.py).
 
 Every problem with a file raises ``TrackingFormatError`` with one line naming file, line and field.
 """
@@ -305,7 +305,7 @@ def read_csv(path: str, mapping: Mapping[str, Any] | None = None) -> RawRecordin
     mapping = dict(mapping or {})
     for k in mapping:
         if k not in MAPPING_KEYS:
-            raise ValueError(f"mapping key {k!r} is not one of: time, <dev>.pos.x..z, <dev>.rot.x..w "
+            raise TrackingFormatError(f"mapping key {k!r} is not one of: time, <dev>.pos.x..z, <dev>.rot.x..w "
                              "(dev = head/left/right), device, pos.x..z, rot.x..w, device.<dev>")
     cols = {k: _resolve_column(path, header, k, v, header_line) for k, v in mapping.items() if not k.startswith("device.")}
     long_layout = "device" in cols or any(k in cols for k in _LONG_KEYS[1:])
@@ -852,25 +852,23 @@ def read_bvh(path: str) -> RawRecording:
     return rec
 
 
-def write_bvh(path: str, rate_hz: float, poses: Mapping[str, tuple[np.ndarray, np.ndarray]], *,
-              units: str = "cm") -> None:
+def devices_bvh(rate_hz: float, poses: Mapping[str, tuple[np.ndarray, np.ndarray]], *, units: str = "cm",
+                source: str = "") -> bvh_mod.BVH:
     """Tracking BVH: a static ROOT TrackingOrigin with Head, LeftController, RightController children,
     each with 6 channels (position, then Z X Y rotation) holding the device pose in file axes/units.
 
-    Written here (fixed layout, ZXY Euler) rather than through model/bvh.py's writer; read back with
-    model/bvh.py's parser like any BVH.
+    ``poses``: per device (positions (N, 3), wxyz quaternions (N, 4)). Write it with
+    ``model.mocap.bvh.write_bvh`` (the one BVH writer); ``read_bvh`` reads it back like any BVH.
     """
     tip = {"m": 0.05, "cm": 5.0, "mm": 50.0}.get(units, 5.0)
-    chans = "CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation"
-    out = ["HIERARCHY", "ROOT TrackingOrigin", "{", "\tOFFSET 0 0 0", "\t" + chans]
-    for d in DEVICES:
-        out += [f"\tJOINT {_BVH_NAMES[d]}", "\t{", "\t\tOFFSET 0 0 0", "\t\t" + chans, "\t\tEnd Site", "\t\t{",
-                f"\t\t\tOFFSET 0 0 {-tip:g}", "\t\t}", "\t}"]
     n = len(poses["head"][0])
-    out += ["}", "MOTION", f"Frames: {n}", f"Frame Time: {_fmt(1.0 / rate_hz)}"]
-    cols = [np.zeros((n, 6))]
-    for d in DEVICES:
-        cols.append(np.concatenate([poses[d][0], matrix_to_euler_zxy(quat_to_matrix(poses[d][1]))], axis=1))
-    data = np.concatenate(cols, axis=1)
-    out += [" ".join(_fmt(v) for v in row) for row in data]
-    Path(path).write_text("\n".join(out) + "\n")
+    names = ["TrackingOrigin"] + [_BVH_NAMES[d] for d in DEVICES]
+    local_rot = np.tile(np.eye(3), (n, len(names), 1, 1))
+    local_trans = np.zeros((n, len(names), 3))
+    for j, d in enumerate(DEVICES, 1):
+        local_trans[:, j] = poses[d][0]
+        local_rot[:, j] = quat_to_matrix(poses[d][1])
+    return bvh_mod.BVH(names=names, parents=[-1, 0, 0, 0], offsets=np.zeros((len(names), 3)),
+                       channels=[("Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation")]
+                       * len(names), local_rot=local_rot, local_trans=local_trans, frame_time=1.0 / rate_hz,
+                       end_sites={j: np.array([0.0, 0.0, -tip]) for j in range(1, len(names))}, source=source)

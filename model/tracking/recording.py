@@ -56,7 +56,10 @@ from typing import TYPE_CHECKING, Any, Mapping, Sequence
 import numpy as np
 
 from . import formats as tf
-from ..geom.rotations_np import axis_rotation, matrix_to_quat, quat_slerp, quat_to_matrix
+from ..mocap.bvh import write_bvh
+from ..geom.frames import OPENXR_TO_BLENDER, UNITY_TO_BLENDER, Y_UP_TO_Z_UP
+from ..geom.resample import output_times, sample_tracks
+from ..geom.rotations_np import axis_rotation, matrix_to_quat, project_to_rotation, quat_to_matrix
 from ..errors import OptionError, TrackingFormatError
 from .formats import DEVICES, RawDevice, RawRecording
 
@@ -74,8 +77,8 @@ UNITS: dict[str, float] = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 TIME_UNITS: dict[str, float] = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
 FORMATS: tuple[str, ...] = ("csv", "tsv", "csv_long", "jsonl", "jsonl_openvr", "bvh")
 
-_OPENXR_TO_BLENDER = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # Rx(+90): -Z forward -> +Y
-_UNITY_TO_BLENDER = np.array([[1.0, 0, 0], [0, 0, 1], [0, 1, 0]])  # swap y/z (a reflection)
+# resampled grids take a time within this many frames past the last sample as still inside
+_GRID_TOL_FRAMES = 1e-3
 
 
 def convention_basis(convention: str) -> tuple[np.ndarray, np.ndarray]:
@@ -84,11 +87,11 @@ def convention_basis(convention: str) -> tuple[np.ndarray, np.ndarray]:
     if convention == "blender":
         return eye, eye
     if convention == "openxr":
-        return _OPENXR_TO_BLENDER, _OPENXR_TO_BLENDER.T
+        return OPENXR_TO_BLENDER, OPENXR_TO_BLENDER.T
     if convention == "unity":
-        return _UNITY_TO_BLENDER, _UNITY_TO_BLENDER.T
-    if convention == "blender_xr":
-        return eye, _OPENXR_TO_BLENDER.T
+        return UNITY_TO_BLENDER, UNITY_TO_BLENDER.T
+    if convention == "blender_xr":  # camera-style device axes: the OpenXR turn, applied to the device only
+        return eye, OPENXR_TO_BLENDER.T
     raise OptionError(f"convention must be one of {CONVENTIONS} or 'auto', got {convention!r}")
 
 
@@ -256,16 +259,6 @@ def apply_offsets(tracking: Tracking, offsets: str | Offsets | Mapping[str, Any]
                    info={**tracking.info, "offsets": off.name})
 
 
-def _interp_poses(t: np.ndarray, pos: np.ndarray, quat: np.ndarray, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Linear positions and slerped rotations of samples (t sorted, strictly increasing) at ``grid``."""
-    i = np.clip(np.searchsorted(t, grid, side="right") - 1, 0, len(t) - 2)
-    span = t[i + 1] - t[i]
-    a = np.clip((grid - t[i]) / span, 0.0, 1.0)
-    p = pos[i] + a[:, None] * (pos[i + 1] - pos[i])
-    q = quat_slerp(quat[i], quat[i + 1], a)
-    return p, q
-
-
 def _to_matrix(pos: np.ndarray, quat: np.ndarray) -> np.ndarray:
     out = np.zeros(pos.shape[:-1] + (4, 4))
     out[..., :3, :3] = quat_to_matrix(quat)
@@ -278,12 +271,11 @@ def resample_tracking(tracking: Tracking, fps: float) -> Tracking:
     """Resample to ``fps`` (linear positions, slerp rotations) over the same time span."""
     if abs(fps - tracking.fps) < 1e-9:
         return tracking
-    n = int(math.floor(tracking.times[-1] * fps + 1e-3)) + 1
-    grid = np.arange(n) / fps
+    grid = output_times(0.0, float(tracking.times[-1]), fps, tol=_GRID_TOL_FRAMES / fps)
     out = {}
     for d in DEVICES:
         m = tracking.device(d)
-        p, q = _interp_poses(tracking.times, m[:, :3, 3], matrix_to_quat(m[:, :3, :3]), grid)
+        q, p = sample_tracks(tracking.times, grid, matrix_to_quat(m[:, :3, :3]), m[:, :3, 3])
         out[d] = _to_matrix(p, q)
     return replace(tracking, times=grid, fps=float(fps), warnings=list(tracking.warnings), info=dict(tracking.info), **out)
 
@@ -524,14 +516,13 @@ def _assemble(path: str, cleaned: dict[str, _Clean], convention: str, scale: flo
         if early > max_gap_s:
             warnings.append(f"{d}: no valid tracking during the last {early:.3f} s of the file (from file time "
                             f"{t[-1] + file_t0:.3f} s); the result ends there")
-    n = int(math.floor((t1 - t0) * fps + 1e-3)) + 1
-    if n < 2:
+    grid = t0 + output_times(0.0, t1 - t0, fps, tol=_GRID_TOL_FRAMES / fps)
+    if len(grid) < 2:
         raise TrackingFormatError(path=path, message=f"fewer than 2 frames at {fps:g} fps in the {t1 - t0:.4f} s where all devices are tracked")
-    grid = t0 + np.arange(n) / fps
     mats = {}
     for d in DEVICES:
         t, p, q = joint[d]
-        pp, qq = _interp_poses(t, p, q, grid)
+        qq, pp = sample_tracks(t, grid, q, p)
         mats[d] = _to_matrix(pp, qq)
     info.update({"convention": convention, "scale": scale, "offsets": offsets.name, "time_origin_s": float(t0),
                  "source_rate_hz": float(1.0 / np.median(np.diff(joint["head"][0])))})
@@ -657,15 +648,6 @@ def load_tracking(path: str | Path, *, fmt: str = "auto", convention: str = "aut
                      fps=fps, max_gap_s=max_gap_s, frame_rate=frame_rate)
 
 
-def _orthonormal(m: np.ndarray) -> tuple[np.ndarray, float]:
-    """Nearest rotations (polar decomposition) and the largest scale deviation found."""
-    u, s, vt = np.linalg.svd(m)
-    d = np.sign(np.linalg.det(u @ vt))
-    u[..., :, -1] *= d[..., None]
-    dev = float(np.nanmax(np.abs(s - 1.0))) if s.size else 0.0
-    return u @ vt, dev
-
-
 def tracking_from_matrices(times: Sequence[float] | np.ndarray, head: np.ndarray, left: np.ndarray,
                            right: np.ndarray, *, convention: str = "blender", units: str = "m",
                            offsets: str | Offsets | Mapping[str, Any] = "none", fps: float | None = None,
@@ -685,8 +667,8 @@ def tracking_from_matrices(times: Sequence[float] | np.ndarray, head: np.ndarray
         finite = np.isfinite(m).all(axis=(-1, -2))
         rot = np.tile(np.eye(3), (len(times), 1, 1))
         if finite.any():
-            rot[finite], dev = _orthonormal(m[finite, :3, :3])
-            scale_dev = max(scale_dev, dev)
+            rot[finite], dev = project_to_rotation(m[finite, :3, :3])
+            scale_dev = max(scale_dev, float(np.nanmax(dev)))
         quat = matrix_to_quat(rot)
         quat[~finite] = np.nan
         devices[d] = RawDevice(times.copy(), m[:, :3, 3].copy(), quat, finite.copy(), np.arange(len(times)))
@@ -747,7 +729,7 @@ def write_tracking(tracking: Tracking, path: str | Path, fmt: str = "csv", *, co
     else:
         if time_units != "s":
             raise OptionError("BVH stores a frame time in seconds: use time_units='s'")
-        tf.write_bvh(path, tr.fps, poses, units=units)
+        write_bvh(path, tf.devices_bvh(tr.fps, poses, units=units, source=path), precision=9)
 
 
 def write_device_recording(joints_head: np.ndarray, joints_left: np.ndarray, joints_right: np.ndarray,
@@ -807,7 +789,7 @@ def calibrate_from_tpose(tracking_raw: Tracking, frame: int, *, rest_layout: np.
             notes.append(f"frame {frame}: heading from the HMD and from the hands differ by {ang:.0f} deg "
                          "(not a T-pose facing forward?)")
     heading = axis_rotation("z", math.degrees(yaw))  # maps +Y to fwd
-    root = heading @ axis_rotation("z", 180.0) @ axis_rotation("x", 90.0)  # Rx(90) faces -Y; turn to face fwd
+    root = heading @ axis_rotation("z", 180.0) @ Y_UP_TO_Z_UP  # Y_UP_TO_Z_UP faces -Y; turn to face fwd
     head_pos = hmd[:3, 3] + heading @ np.asarray(head_offset, dtype=np.float64)
     targets = {}
     for i, d in enumerate(DEVICES):

@@ -1,0 +1,75 @@
+"""The benchmark harness runs end to end on tiny shapes and writes a complete JSON (not a speed test)."""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from helpers import ROOT
+
+
+def _positive(x: Any) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
+
+
+@pytest.mark.slow
+def test_quick_bench_writes_every_section(tmp_path: Path) -> None:
+    out = tmp_path / "bench.json"
+    res = subprocess.run([sys.executable, "-m", "model.bench", "--quick", "--json", str(out)], cwd=ROOT,
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    r = json.loads(out.read_text())
+    assert (tmp_path / "bench.png").stat().st_size > 1000  # the plot, next to the JSON
+
+    m = r["machine"]
+    assert m["cpu"] and m["torch"] and _positive(m["threads"]) and _positive(m["logical_cores"])
+    assert len(r["load"]["start"]["loadavg"]) == 3 and "end" in r["load"]
+
+    scan_rows = r["tables"]["scan"]
+    paths = {row["path"] for row in scan_rows}
+    assert {"reference", "torch"} <= paths
+    for row in scan_rows:
+        assert _positive(row["fwd_ms"]) and _positive(row["fwd_speedup"])
+        assert row["fwd_bwd_ms"] is None or _positive(row["fwd_bwd_ms"])
+    assert {"temporal E1/D2", "spatial M"} <= {row["module"] for row in scan_rows}
+
+    for name in ("mmd", "mmd_small", "agrol"):
+        c = r["configs"][name]
+        for key in ("poses_per_s", "latency_ms", "poses_per_s_bf16", "latency_ms_bf16"):
+            assert _positive(c[key]), (name, key)
+        for dtype in ("fp32", "bf16"):
+            batches = r["throughput"][name][dtype]["batches"]
+            assert [b["batch"] for b in batches] == [1, 2]
+            assert all(_positive(b["poses_per_s"]) and _positive(b["ms"]) for b in batches)
+    err = r["configs"]["mmd"]["bf16_vs_fp32"]
+    assert err["rot_max_deg"] >= err["rot_mean_deg"] >= 0 and err["joint_max_mm"] >= 0
+
+    peak = r["peak"]
+    assert _positive(peak["matmul"]["fp32"]["gflops"]) and _positive(peak["matmul"]["bf16"]["gflops"])
+    f = peak["flops"]["mmd"]
+    assert _positive(f["matmul_conv_flops_per_window"]) and _positive(f["scan_flops_per_window"])
+    assert all(_positive(row["fraction"]) for row in peak["fraction_of_limit"])
+
+    mem = r["memory"]
+    assert mem["status"] == "ok", mem
+    assert _positive(mem["peak_rss_mb"]) and mem["frames"] == 1000
+
+
+@pytest.mark.slow
+def test_cuda_request_without_a_gpu_says_so(tmp_path: Path) -> None:
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("a CUDA GPU is present: this checks the no-GPU fallback")
+    out = tmp_path / "b.json"
+    res = subprocess.run([sys.executable, "-m", "model.bench", "--quick", "--device", "cuda", "--only", "peak",
+                          "--json", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "CUDA was requested but is not available" in res.stdout
+    r = json.loads(out.read_text())
+    assert r["device_requested"] == "cuda" and r["machine"]["device"] == "cpu" and r["notes"]

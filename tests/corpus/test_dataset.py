@@ -1,0 +1,139 @@
+import json
+import math
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from model.corpus import dataset as D
+from model.geom.rotations import yaw_matrix
+from model.body import features
+from model.body import skeleton
+from model.mocap.io import load_motion
+
+TAKES = ("dataset-2_walk_normal_001", "dataset-2_run_active_001")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Small tensor ops on a busy 2-core machine are far faster single-threaded."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_parse_take_name():
+    assert D.parse_take_name("dataset-2_walk-turn-left_normal_001") == ("walk-turn-left", "normal", 1)
+    assert D.parse_take_name("dataset-2_raise-up-both-hands_elderly_120") == ("raise-up-both-hands", "elderly", 120)
+    with pytest.raises(ValueError, match="take name"):
+        D.parse_take_name("walk_001")
+
+
+def test_make_splits_deterministic_stratified():
+    contents = ["walk", "run", "wave-left-hand"]
+    stems = [f"dataset-2_{c}_{s}_{i:03d}" for c in contents for s in ("normal", "active") for i in range(1, 1 + 17 + 4 * len(c))]
+    a = D.make_splits(stems)
+    assert a == D.make_splits(list(reversed(stems)))
+    assert set(a["train"]) | set(a["val"]) | set(a["test"]) == set(stems)
+    assert sum(len(v) for v in a.values()) == len(stems)
+    for c in contents:
+        n = sum(s.split("_")[1] == c for s in stems)
+        for name, frac in zip(D.SPLIT_NAMES[1:], D.SPLIT_FRACTIONS[1:]):
+            assert sum(s.split("_")[1] == c for s in a[name]) == round(n * frac)
+    assert D.make_splits(stems, salt="other") != a
+
+
+def test_committed_splits():
+    splits = {k: D.read_split(k) for k in D.SPLIT_NAMES}
+    assert [len(splits[k]) for k in D.SPLIT_NAMES] == [2320, 291, 291]
+    assert not set(splits["train"]) & set(splits["val"]) and not set(splits["train"]) & set(splits["test"])
+    assert not set(splits["val"]) & set(splits["test"])
+    for k in ("val", "test"):
+        assert len({D.parse_take_name(s)[0] for s in splits[k]}) == 10
+    # the split only depends on the names
+    assert D.make_splits(sum(splits.values(), [])) == splits
+
+
+@pytest.fixture(scope="module")
+def cache(samples_dir, tmp_path_factory):
+    src = tmp_path_factory.mktemp("src")
+    for t in TAKES:
+        shutil.copy(samples_dir / f"{t}.bvh", src / f"{t}.bvh")
+    (src / "sub").mkdir()
+    (src / "sub" / "dataset-2_walk_broken_001.bvh").write_text("HIERARCHY\nROOT Hips\n{\n")
+    out = tmp_path_factory.mktemp("cache")
+    index = D.build_cache(src, out, progress=False)
+    return src, out, index
+
+
+def test_build_cache(cache):
+    src, out, index = cache
+    assert sorted(index["takes"]) == sorted(TAKES)
+    assert list(index["failed"]) == ["dataset-2_walk_broken_001"]
+    assert "line" in index["failed"]["dataset-2_walk_broken_001"]
+    assert json.loads((out / "index.json").read_text())["frames"] == index["frames"]
+    t = D.load_take(out, TAKES[0])
+    assert t["pose6d"].dtype == np.float32 and t["sparse"].dtype == np.float32
+    assert t["pose6d"].shape == (2 * 273 - 1, 132) and t["sparse"].shape == (545, 54) and t["trans"].shape == (545, 3)
+    assert float(t["fps"]) == 60.0 and str(t["content"]) == "walk" and str(t["style"]) == "normal"
+    m = load_motion(src / f"{TAKES[0]}.bvh", fps=60.0)
+    want = features.sparse_from_motion(m.local_rot.double(), m.trans.double(),
+                                       skeleton.rest_joints("male", torch.float64))
+    np.testing.assert_allclose(t["sparse"], want.numpy(), atol=2e-5)
+    np.testing.assert_allclose(t["pose6d"], features.pose_to_6d(m.local_rot).numpy(), atol=1e-6)
+    # a second run keeps the files
+    again = D.build_cache(src, out, progress=False)
+    assert again["takes"] == index["takes"]
+
+
+def test_sampler_windows_and_determinism(cache):
+    _, out, _ = cache
+    s = D.WindowSampler(out, list(TAKES), window=96, batch=5, seed=3, augment=False)
+    assert s.num_frames == 545 + 135 and len(s) == (545 - 95 + 135 - 95) // 5
+    sp, po = s.sample()
+    assert sp.shape == (5, 96, 54) and po.shape == (5, 96, 132) and sp.dtype == torch.float32
+    starts = s.starts.tolist()
+    for b in range(5):
+        hits = [i for i in starts if torch.equal(s.sparse[i:i + 96], sp[b])]
+        assert hits and torch.equal(s.pose6d[hits[0]:hits[0] + 96], po[b])
+    s2 = D.WindowSampler(out, list(TAKES), window=96, batch=5, seed=3, augment=True)
+    s3 = D.WindowSampler(out, list(TAKES), window=96, batch=5, seed=3, augment=True)
+    for (a1, b1), (a2, b2) in zip(s2, s3):
+        assert torch.equal(a1, a2) and torch.equal(b1, b2)
+    assert sum(1 for _ in s2) == len(s2)
+    short = D.WindowSampler(out, list(TAKES) + ["dataset-2_walk_missing_001"], window=200, batch=2)
+    assert short.skipped_short == ["dataset-2_run_active_001"] and short.missing == ["dataset-2_walk_missing_001"]
+    with pytest.raises(ValueError, match="no cached take"):
+        D.WindowSampler(out, list(TAKES), window=10_000)
+
+
+def test_augmentation_equals_features_of_the_turned_motion(cache):
+    _, out, _ = cache
+    t = D.load_take(out, TAKES[0])
+    local = features.pose_from_6d(torch.from_numpy(t["pose6d"]).double())
+    trans = torch.from_numpy(t["trans"]).double()
+    rest = skeleton.rest_joints("male", torch.float64)
+    yaw = yaw_matrix(torch.tensor([1.234], dtype=torch.float64))
+    shift = torch.tensor([[0.4, -0.7, 0.0]], dtype=torch.float64)
+    sp, po = D.augment_batch(torch.from_numpy(t["sparse"]).double()[None], torch.from_numpy(t["pose6d"]).double()[None],
+                             yaw, shift)
+    turned = local.clone()
+    turned[:, 0] = yaw[0] @ local[:, 0]
+    trans2 = (yaw[0] @ (rest[0] + trans).T).T + shift[0] - rest[0]
+    want = features.sparse_from_motion(turned, trans2, rest)
+    assert torch.allclose(sp[0], want, atol=1e-4)
+    assert torch.allclose(po[0], features.pose_to_6d(turned), atol=1e-5)
+    assert math.isclose(float(torch.det(yaw[0])), 1.0)
+
+
+def test_load_split_motions(cache, tmp_path):
+    _, out, _ = cache
+    split = tmp_path / "mine.txt"
+    split.write_text("\n".join(TAKES + ("dataset-2_walk_missing_001",)) + "\n")
+    ms = D.load_split_motions(out, split)
+    assert [m.source for m in ms] == list(TAKES)
+    assert ms[0].fps == 60.0 and ms[0].meta["content"] == "walk" and ms[1].num_frames == 135
+    t = D.load_take(out, TAKES[1])
+    assert torch.allclose(features.pose_to_6d(ms[1].local_rot), torch.from_numpy(t["pose6d"]), atol=1e-5)
