@@ -77,9 +77,12 @@ def _check_pair(recon: Any, gt: Motion) -> None:
 
 
 def _positions(recon: Any, gt: Motion, rest: Tensor) -> tuple[Tensor, Tensor]:
+    # a performer-scaled skeleton (Motion.scale, model/cleanup/calibrate.py) scales the rest joints
     pred_pos, _ = skeleton.forward_kinematics(recon.local_rot.detach().cpu().double(),
-                                              recon.trans.detach().cpu().double(), rest)
-    gt_pos, _ = skeleton.forward_kinematics(gt.local_rot.double(), gt.trans.double(), rest)
+                                              recon.trans.detach().cpu().double(),
+                                              rest * float(getattr(recon, "scale", 1.0)))
+    gt_pos, _ = skeleton.forward_kinematics(gt.local_rot.double(), gt.trans.double(),
+                                            rest * float(getattr(gt, "scale", 1.0)))
     return pred_pos, gt_pos
 
 
@@ -172,8 +175,10 @@ def file_takes(paths: Sequence[str | Path], *, joint_map: Any = None, fps: float
 DEFAULT_CACHE = Path("~/.cache/mmd-data/cache")  # python -m model.corpus.dataset --cache default
 
 
-def split_takes(split: str, *, cache: str | Path | None = None, fps: float = 60.0) -> list[TakeRef]:
-    """Takes of a Bandai split from the ``model.dataset`` cache, each loaded only when evaluated."""
+def split_takes(split: str, *, cache: str | Path | None = None, fps: float = 60.0,
+                dataset_name: str = "bandai2") -> list[TakeRef]:
+    """Takes of a Bandai split (of Bandai-2 or Bandai-1) from the ``model.corpus`` cache, each loaded only
+    when evaluated."""
     from ..corpus import dataset
 
     root = Path(cache or DEFAULT_CACHE).expanduser()
@@ -190,17 +195,22 @@ def split_takes(split: str, *, cache: str | Path | None = None, fps: float = 60.
             m = resample_motion(m, fps)
         return m
 
-    return [TakeRef(f"bandai:{stem}", (lambda s=stem: load(s))) for stem in dataset.read_split(split)]
+    prefix = "bandai" if dataset_name == "bandai2" else dataset_name
+    return [TakeRef(f"{prefix}:{stem}", (lambda s=stem: load(s)))
+            for stem in dataset.read_split(split, dataset=dataset_name)]
 
 
 def resolve_data(specs: Sequence[str], *, split: str = "test", joint_map: Any = None,
                  fps: float = 60.0, cache: str | Path | None = None) -> list[TakeRef]:
-    """``--data`` values -> takes: ``bandai[:SPLIT]`` for a cached split, anything else a file/folder."""
+    """``--data`` values -> takes: ``bandai[:SPLIT]`` (= ``bandai2[:SPLIT]``, Bandai-2) or ``bandai1[:SPLIT]``
+    for a cached split, anything else a file/folder."""
     takes: list[TakeRef] = []
     paths: list[str] = []
     for spec in specs:
-        if spec == "bandai" or spec.startswith("bandai:"):
-            takes += split_takes(spec.partition(":")[2] or split, cache=cache, fps=fps)
+        name, _, sub = spec.partition(":")
+        if name in ("bandai", "bandai2", "bandai1"):
+            takes += split_takes(sub or split, cache=cache, fps=fps,
+                                 dataset_name="bandai1" if name == "bandai1" else "bandai2")
         else:
             paths.append(spec)
     if paths:
@@ -306,7 +316,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--baseline", action="append", default=[], choices=["mean_pose", "nearest"],
                    help="evaluate a trivial baseline (repeatable)")
     p.add_argument("--data", nargs="+", required=True, metavar="PATH",
-                   help="AMASS .npz / BVH files, folders, or bandai[:SPLIT]")
+                   help="AMASS .npz / BVH files, folders, bandai[:SPLIT] (Bandai-2) or bandai1[:SPLIT] (Bandai-1)")
     p.add_argument("--split", default="test", help="split used by a bare --data bandai (default: test)")
     p.add_argument("--json", metavar="OUT", help="write the results as JSON")
     p.add_argument("--per-joint-png", metavar="OUT.png", help="per-joint error bar chart of every method")

@@ -137,3 +137,23 @@ def test_load_split_motions(cache, tmp_path):
     assert ms[0].fps == 60.0 and ms[0].meta["content"] == "walk" and ms[1].num_frames == 135
     t = D.load_take(out, TAKES[1])
     assert torch.allclose(features.pose_to_6d(ms[1].local_rot), torch.from_numpy(t["pose6d"]), atol=1e-5)
+
+
+def test_bandai1_names_and_committed_split():
+    assert D.parse_take_name("dataset-1_walk-back_not-confident_002") == ("walk-back", "not-confident", 2)
+    assert D.dataset_of("dataset-1_bow_angry_001") == "bandai1" and D.dataset_of("dataset-2_run_active_001") == "bandai2"
+    with pytest.raises(ValueError, match="take name"):
+        D.dataset_of("dataset-3_walk_normal_001")
+    splits = {k: D.read_split(k, dataset="bandai1") for k in D.SPLIT_NAMES}
+    assert [len(splits[k]) for k in D.SPLIT_NAMES] == [122, 11, 11]
+    assert all(D.dataset_of(s) == "bandai1" for v in splits.values() for s in v)
+    assert not set(splits["train"]) & (set(splits["val"]) | set(splits["test"]))
+    assert not set(splits["val"]) & set(splits["test"])
+    # its own salt: the split depends only on the names, and Bandai-2's files are untouched
+    assert D.make_splits(sum(splits.values(), []), salt=D.DATASETS["bandai1"][1]) == splits
+    assert D.split_path("test", dataset="bandai1").name == "bandai1_test.txt"
+    assert D.split_path("test").name == "bandai_test.txt"
+    both = D.read_splits("test", ("bandai2", "bandai1"))
+    assert both == D.read_split("test") + splits["test"]
+    with pytest.raises(ValueError, match="unknown dataset"):
+        D.read_splits("test", ("bandai3",))

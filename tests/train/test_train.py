@@ -30,3 +30,68 @@ def test_train_resume_export(tmp_path, samples_dir):
     assert torch.isfinite(res.local_rot).all()
     exported = train.export_checkpoint(out, tmp_path / "again.safetensors")
     assert read_info(exported)["meta"]["steps"] == 5
+
+
+def test_learning_rate_warms_up_then_decays_to_the_floor():
+    lr = train.learning_rate
+    assert lr(0.0, 0, 1e-3, 100, "cosine") == pytest.approx(1e-5)          # step 1 of 100 warm-up steps
+    assert lr(0.0, 99, 1e-3, 100, "cosine") == pytest.approx(1e-3)
+    assert lr(0.5, 500, 1e-3, 100, "cosine") == pytest.approx(1e-3 * (0.02 + 0.98 * 0.5))
+    assert lr(1.0, 900, 1e-3, 100, "cosine") == pytest.approx(2e-5)        # 2 % of the peak at the budget
+    assert lr(3.0, 900, 1e-3, 100, "cosine") == pytest.approx(2e-5)        # and stays there
+    assert lr(0.7, 900, 1e-3, 100, "constant") == 1e-3
+    with pytest.raises(ValueError):
+        lr(0.1, 1, 1e-3, 0, "linear")
+
+
+def test_sampler_timesteps_are_the_few_step_samplers():
+    from model.nn.diffusion import Diffusion
+    d = Diffusion()
+    g = torch.Generator().manual_seed(0)
+    t = d.training_timesteps(4000, "sampler", 5, generator=g)
+    assert set(t.tolist()) == {800, 600, 400, 200, 0}
+    t = d.training_timesteps(4000, "sampler", 5, spread=10, generator=g)
+    assert t.min() >= 0 and t.max() <= 810 and len(set(t.tolist())) > 5
+    assert all(min(abs(x - c) for c in (800, 600, 400, 200, 0)) <= 10 for x in t.tolist())
+    u = d.training_timesteps(4000, "uniform", generator=g)
+    assert u.min() >= 0 and u.max() <= 999 and len(set(u.tolist())) > 500
+    with pytest.raises(ValueError):
+        d.training_timesteps(4, "nearby")
+
+
+def test_fk_loss_is_zero_at_the_target_and_pulls_towards_it():
+    from model.body import features
+    n = 2 * 16
+    torch.manual_seed(0)
+    x0 = features.pose_to_6d(torch.linalg.qr(torch.randn(n, 22, 3, 3))[0] * torch.tensor([1., 1., 1.])).reshape(2, 16, 132)
+    mean, std = torch.zeros(132), torch.ones(132)
+    aux = train.fk_loss(mean, std, w_pos=1.0, w_vel=0.1)
+    assert aux(x0, x0).item() == pytest.approx(0.0, abs=1e-6)
+    pred = (x0 + 0.05 * torch.randn_like(x0)).requires_grad_(True)
+    loss = aux(pred, x0)
+    loss.backward()
+    assert loss.item() > 0 and torch.isfinite(pred.grad).all() and pred.grad.abs().sum() > 0
+
+
+def test_window_metrics_of_a_perfect_denoiser_are_zero(tmp_path, samples_dir):
+    from model.nn.diffusion import Diffusion
+    cache = tmp_path / "cache"
+    dataset.build_cache(sorted(samples_dir.glob("*.bvh"))[:2], cache, progress=False)
+    stems = [p.stem for p in (cache / "takes").glob("*.npz")]
+    batches = train.metric_windows(cache, stems, window=32, n=32)
+    sparse, pose = batches[0]
+    mean, std = pose.reshape(-1, 132).mean(0), pose.reshape(-1, 132).std(0).clamp_min(1e-2)
+    target = (pose - mean) / std
+
+    class Perfect(torch.nn.Module):
+        def forward(self, x, t, sp):
+            return target
+    m = train.window_metrics(Perfect(), Diffusion(), batches, mean, std, "cpu")
+    assert m["mpjpe"] < 1e-3 and m["mpjre"] < 1e-2
+    noisy = train.window_metrics(Zero(), Diffusion(), batches, mean, std, "cpu")
+    assert noisy["mpjpe"] > 1.0
+
+
+class Zero(torch.nn.Module):
+    def forward(self, x, t, sp):
+        return torch.zeros_like(x)
