@@ -56,7 +56,7 @@ from ..paths import PACKAGE_DIR
 
 ROOT = PACKAGE_DIR.parent
 BUNDLED_JSON = ROOT / "assets" / "mmd_weights.json"
-SECTIONS = ("scan", "model", "agrol", "peak", "memory")
+SECTIONS = ("scan", "model", "agrol", "peak", "train", "memory")
 RESULT_TAG = "MMD_BENCH_RESULT "
 HOUR_FRAMES = 216_000
 # Explicit FLOP count of the selective scan (FlopCounterMode cannot see inside the C kernel), per
@@ -445,6 +445,58 @@ def cuda_graph_latency(cfg: ModelConfig, steps: int, repeats: int, dtype: str) -
         return {"dtype": dtype, "error": f"CUDA graph capture failed, eager only: {type(ex).__name__}: {ex}"}
 
 
+# ---------------------------------------------------------------------------------------------- train
+
+def bench_train(configs: list[tuple[str, ModelConfig]], batch: int, repeats: int, warmup: int = 2,
+                device: str = "cpu") -> list[dict[str, Any]]:
+    """Seconds per optimiser step of ``model.train``'s own step (train_step: sampler timesteps, FK losses,
+    AdamW, clipping) at ``batch`` windows, fp32 (today's path) against bf16 autocast, interleaved step by
+    step so both see the same machine load; plus how far one bf16 step's gradient is from fp32's."""
+    from ..nn.diffusion import Diffusion
+    from ..train.loop import fk_loss, train_step
+
+    rows = []
+    for name, cfg in configs:
+        g = torch.Generator().manual_seed(0)
+        x0 = torch.randn(batch, cfg.window, features.POSE_DIM, generator=g, device="cpu").to(device)
+        sparse = torch.randn(batch, cfg.window, features.SPARSE_DIM, generator=g, device="cpu").to(device)
+        mean = torch.zeros(features.POSE_DIM, device=device)
+        std = torch.ones(features.POSE_DIM, device=device)
+        aux = fk_loss(mean, std, 1.0, 0.1)
+        diffusion = Diffusion()
+        runs = {}
+        for path in ("fp32", "bf16"):
+            torch.manual_seed(0)
+            model = build_denoiser(cfg).to(device).train()
+            runs[path] = (model, torch.optim.AdamW(model.parameters(), lr=1e-4))
+        walls: dict[str, list[float]] = {"fp32": [], "bf16": []}
+        for i in range(warmup + repeats):
+            for path, (model, opt) in runs.items():
+                gen = torch.Generator().manual_seed(i)
+                synchronize(device)
+                t0 = time.perf_counter()
+                train_step(model, opt, diffusion, x0, sparse, gen, aux=aux, bf16=path == "bf16")
+                synchronize(device)
+                if i >= warmup:
+                    walls[path].append(time.perf_counter() - t0)
+        grad = {}
+        for path in ("fp32", "bf16"):  # one gradient of identical weights and noise under each path
+            torch.manual_seed(0)
+            model = build_denoiser(cfg).to(device).train()
+            ctx = torch.autocast(device.split(":")[0], dtype=torch.bfloat16) if path == "bf16" else contextlib.nullcontext()
+            with ctx:
+                loss = diffusion.training_loss(model, x0, sparse, generator=torch.Generator().manual_seed(7),
+                                               timesteps="sampler", aux=aux)
+            loss.backward()
+            grad[path] = (float(loss.detach()), torch.cat([p.grad.flatten().float() for p in model.parameters()]))
+        cos = float(torch.nn.functional.cosine_similarity(grad["fp32"][1], grad["bf16"][1], dim=0))
+        fp, bf = statistics.median(walls["fp32"]), statistics.median(walls["bf16"])
+        rows.append({"config": name, "batch": batch, "repeats": repeats, "fp32_s_per_step": fp,
+                     "bf16_s_per_step": bf, "speedup_bf16": fp / bf, "grad_cosine_bf16_vs_fp32": cos,
+                     "loss_fp32": grad["fp32"][0], "loss_bf16": grad["bf16"][0]})
+    return rows
+
+
 # ---------------------------------------------------------------------------------- subprocess workers
 
 def _run_worker(kind: str, params: dict[str, Any], timeout: float) -> dict[str, Any]:
@@ -749,6 +801,16 @@ def main(argv: list[str] | None = None) -> int:
         results["cuda_graphs"] = [cuda_graph_latency(main_cfg, args.steps, repeats, d) for d in ("fp32", "bf16")]
         print("\n== CUDA graphs (batch-1 window):", results["cuda_graphs"])
     threads = torch.get_num_threads()
+    lap("train")
+    if "train" in sections:
+        train_cfgs = [("mmd_small", second[1] if quick else named_config("mmd_small")), (main_name, main_cfg)]
+        results["train"] = bench_train(train_cfgs, batch=2 if quick else 32, repeats=1 if quick else max(3, repeats),
+                                       warmup=1 if quick else 2, device=device)
+        print("\n== train (s per optimiser step, model.train's step, interleaved fp32 / bf16 autocast)\n"
+              + table(results["train"], [("config", "config", "s"), ("batch", "batch", "d"),
+                                         ("fp32_s_per_step", "fp32 s", ".3f"), ("bf16_s_per_step", "bf16 s", ".3f"),
+                                         ("speedup_bf16", "bf16 x", ".2f"),
+                                         ("grad_cosine_bf16_vs_fp32", "grad cos", ".4f")]), flush=True)
     lap("memory")
     if "memory" in sections:
         params = {"frames": mem_frames, "steps": args.steps if mem_cfg_name == "mmd" else 1, "threads": threads,

@@ -9,6 +9,7 @@ a final export of the EMA weights with normalisation stats, provenance and the l
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import time
@@ -181,6 +182,25 @@ def fk_loss(mean: Tensor, std: Tensor, w_pos: float, w_vel: float):
     return aux
 
 
+def train_step(model, opt: torch.optim.Optimizer, diffusion: Diffusion, x0: Tensor, sparse: Tensor,
+               generator: torch.Generator, *, timesteps: str = "sampler", sampler_steps: int = 5, spread: int = 0,
+               aux=None, bf16: bool = False, clip: float = 1.0) -> float:
+    """One AdamW step on a batch (what `main` runs and `model.bench`'s train section times); returns the loss.
+
+    ``bf16``: forward and loss under CPU/CUDA bf16 autocast (weights, optimiser state and the loss
+    reduction stay fp32; autocast picks bf16 for the matmuls, the scan kernels stay fp32).
+    """
+    ctx = torch.autocast(x0.device.type, dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
+    with ctx:
+        loss = diffusion.training_loss(model, x0, sparse, generator=generator, timesteps=timesteps,
+                                       sampler_steps=sampler_steps, spread=spread, aux=aux)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
+    opt.step()
+    return float(loss.detach())
+
+
 def data_note(datasets) -> str:
     names = {"bandai2": "Bandai Namco Research Motion Dataset 2 (splits/bandai_train.txt)",
              "bandai1": "Bandai Namco Research Motion Dataset 1 (splits/bandai1_train.txt)"}
@@ -206,6 +226,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--t-spread", type=int, default=0, help="with --timesteps sampler, draw t within +-this")
     ap.add_argument("--fk-pos", type=float, default=0.0, help="weight of the FK joint-position L1 loss (m)")
     ap.add_argument("--fk-vel", type=float, default=0.0, help="weight of the FK joint-velocity L1 loss (m/s)")
+    ap.add_argument("--bf16", action="store_true", help="bf16 autocast for forward + loss (fp32 master weights)")
     ap.add_argument("--weight-decay", type=float, default=1e-4)
     ap.add_argument("--ema", type=float, default=0.999)
     ap.add_argument("--steps", type=int, default=200000, help="stop after this many optimiser steps")
@@ -310,15 +331,10 @@ def main(argv: list[str] | None = None) -> int:
                 group["lr"] = learning_rate(progress(), step - start_step, args.lr, args.warmup, args.schedule)
             sparse, pose = sampler.sample()
             x0 = ((pose.to(device) - mean_d) / std_d)
-            loss = diffusion.training_loss(model, x0, sparse.to(device), generator=g, timesteps=args.timesteps,
-                                           sampler_steps=cfg.steps, spread=args.t_spread, aux=aux)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-            opt.step()
+            lv = train_step(model, opt, diffusion, x0, sparse.to(device), g, timesteps=args.timesteps,
+                            sampler_steps=cfg.steps, spread=args.t_spread, aux=aux, bf16=args.bf16)
             ema.update(model)
             step += 1
-            lv = loss.item()
             if not math.isfinite(lv):
                 raise RuntimeError(f"loss became {lv} at step {step}")
             running = lv if running is None else 0.98 * running + 0.02 * lv
@@ -396,7 +412,7 @@ def run_meta(args: dict, datasets, step: int, minutes: float, choice: dict) -> d
     """Provenance stored in exported weights: data, licence, recipe, steps, CPU-hours."""
     threads = args.get("threads") or torch.get_num_threads()
     keys = ("batch", "lr", "schedule", "warmup", "timesteps", "t_spread", "fk_pos", "fk_vel", "weight_decay",
-            "ema", "config", "init")
+            "ema", "config", "init", "bf16")
     return {"data": data_note(datasets), "licence": "CC BY-NC 4.0 (non-commercial)", "licence_note": LICENCE_NOTE,
             "steps": step, "train_minutes": minutes, "cpu_hours": round(minutes / 60 * threads, 2),
             "threads": threads, **{k: args.get(k) for k in keys}, **choice}

@@ -55,6 +55,11 @@ def test_quick_bench_writes_every_section(tmp_path: Path) -> None:
     assert _positive(f["matmul_conv_flops_per_window"]) and _positive(f["scan_flops_per_window"])
     assert all(_positive(row["fraction"]) for row in peak["fraction_of_limit"])
 
+    train_rows = r["train"]
+    assert [t["config"] for t in train_rows] == ["mmd_small", "mmd"]
+    for t in train_rows:
+        assert _positive(t["fp32_s_per_step"]) and _positive(t["bf16_s_per_step"]) and _positive(t["speedup_bf16"])
+        assert 0.9 < t["grad_cosine_bf16_vs_fp32"] <= 1.0001  # bf16 rounding, same direction
     mem = r["memory"]
     assert mem["status"] == "ok", mem
     assert _positive(mem["peak_rss_mb"]) and mem["frames"] == 1000

@@ -30,6 +30,14 @@ def test_train_resume_export(tmp_path, samples_dir):
     assert torch.isfinite(res.local_rot).all()
     exported = train.export_checkpoint(out, tmp_path / "again.safetensors")
     assert read_info(exported)["meta"]["steps"] == 5
+    # a later session without the checkpoint resumes from the committed weights: config, normalisation
+    # and step count come from the file, the optimiser restarts
+    out2 = tmp_path / "run2"
+    more = ["--data", str(cache), "--out", str(out2), "--batch", "4", "--threads", "1", "--val-every", "2"]
+    assert train.main(more + ["--init", str(out / "final.safetensors"), "--steps", "7"]) == 0
+    meta = read_info(out2 / "final.safetensors")["meta"]
+    assert meta["steps"] == 7 and meta["init"] == str(out / "final.safetensors") and meta["cpu_hours"] >= 0
+    assert read_info(out2 / "final.safetensors")["config"] == read_info(out / "final.safetensors")["config"]
 
 
 def test_learning_rate_warms_up_then_decays_to_the_floor():
