@@ -24,7 +24,8 @@ VENV = ROOT / ".venv"
 SHARED = ROOT.parent / "shared"
 # torch first and pinned: on our machines this takes a CPU build from local disk instead of a CUDA download.
 TORCH = "torch==2.13.0"
-REQUIREMENTS = ["numpy>=1.24,<2", "tqdm>=4.60", "safetensors>=0.4", "pytest>=7", "matplotlib>=3.7", "bpy==5.0.1"]
+REQUIREMENTS = ["numpy>=1.24,<2", "tqdm>=4.60", "safetensors>=0.4", "pytest>=7", "matplotlib>=3.7", "bpy==5.0.1",
+                "hypothesis==6.*"]  # the fuzz suite (tests/fuzz); 6.173.3 when this was written
 # optional: the real SMPL body when a user has licensed SMPL model files (pure Python; torch/numpy already here)
 NO_DEPS = ["smplx==0.1.28"]
 REST_JOINTS = "smpl_rest_joints.json"

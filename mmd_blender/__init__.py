@@ -11,9 +11,10 @@ _cli_handle = None
 
 def _modules() -> tuple:
     """The modules that register classes, in registration order (imported here, not at package import)."""
-    from . import ops_heatmap, ops_import, ops_prefs, ops_run, panels, preferences, properties
+    from . import (ops_export, ops_heatmap, ops_import, ops_prefs, ops_retarget, ops_run, panels, preferences,
+                   properties)
 
-    return (preferences, properties, ops_prefs, ops_import, ops_run, ops_heatmap, panels)
+    return (preferences, properties, ops_prefs, ops_import, ops_run, ops_heatmap, ops_retarget, ops_export, panels)
 
 
 def register() -> None:

@@ -79,6 +79,53 @@ def write_channels(owner: object, data_path: str, frames: np.ndarray, values: np
     return curves
 
 
+def write_bezier(owner: object, data_path: str, frames: np.ndarray, values: np.ndarray, left: np.ndarray,
+                 right: np.ndarray, group: str | None = None) -> list[bpy.types.FCurve]:
+    """Bezier keys with explicit (FREE) handles: frames (M,), values (M, K), handles (M, K, 2) as (frame,
+    value) per key (model.key_handles): Blender evaluates exactly the curve they describe."""
+    frames = np.asarray(frames, dtype=np.float32).reshape(-1)
+    values = np.asarray(values, dtype=np.float32).reshape(len(frames), -1)
+    n = len(frames)
+    enums = bpy.types.Keyframe.bl_rna.properties
+    bezier = np.full(n, enums["interpolation"].enum_items["BEZIER"].value, dtype=np.int32)
+    free = np.full(n, enums["handle_left_type"].enum_items["FREE"].value, dtype=np.int32)
+    curves = []
+    for k in range(values.shape[1]):
+        fc = _new_fcurve(owner, data_path, k, group)
+        kp = fc.keyframe_points
+        kp.add(n)
+        kp.foreach_set("co", np.stack([frames, values[:, k]], axis=1).astype(np.float32).ravel())
+        kp.foreach_set("interpolation", bezier)
+        kp.foreach_set("handle_left_type", free)
+        kp.foreach_set("handle_right_type", free)
+        kp.foreach_set("handle_left", np.asarray(left[:, k], dtype=np.float32).ravel())
+        kp.foreach_set("handle_right", np.asarray(right[:, k], dtype=np.float32).ravel())
+        fc.update()
+        curves.append(fc)
+    return curves
+
+
+def push_to_nla(id_block: bpy.types.ID) -> bpy.types.NlaTrack | None:
+    """Keep the assigned action as a (muted) NLA track of its own and unassign it; returns the track.
+
+    What a second Run on the same armature does before it assigns its new action: the previous take
+    stays one click away in the NLA editor (unmute / solo it to play it) and in the action list."""
+    anim = id_block.animation_data
+    if anim is None or anim.action is None:
+        return None
+    action = anim.action
+    slot = getattr(anim, "action_slot", None)
+    track = anim.nla_tracks.new()
+    track.name = action.name
+    start = float(action.frame_range[0])
+    strip = track.strips.new(action.name, int(start), action)
+    if slot is not None and hasattr(strip, "action_slot"):
+        strip.action_slot = slot
+    track.mute = True
+    anim.action = None
+    return track
+
+
 def read_channels(fcurves: Sequence[bpy.types.FCurve], data_path: str, count: int) -> tuple[np.ndarray, np.ndarray]:
     """Keys of data_path[0..count) back as (frames (N,), values (N, count)); all channels must share frames."""
     by_index = {fc.array_index: fc for fc in fcurves if fc.data_path == data_path}

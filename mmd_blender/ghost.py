@@ -32,7 +32,8 @@ def add_ghost(scene: bpy.types.Scene, motion: Any, *, name: str, frame_start: fl
     gender = motion.gender if motion.gender in ("male", "female", "neutral") else "male"
     res = model.Motion(motion.local_rot, motion.trans, float(motion.fps), source=name)
     obj, _action = rig.add_result(scene, res, name=name, frame_start=frame_start, proxy_mesh=proxy_mesh,
-                                  gender="male" if protocol_skeleton and body is None else gender, body=body)
+                                  gender="male" if protocol_skeleton and body is None else gender, body=body,
+                                  rig_options=rig.SMPL_RIG)
     obj[ROLE] = "ground_truth"
     obj["mmd_source"] = str(getattr(motion, "source", "") or "")
     obj["mmd_file_gender"] = gender

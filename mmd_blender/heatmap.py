@@ -83,7 +83,7 @@ def _key_errors(scene: bpy.types.Scene, recon: bpy.types.Object, errors: np.ndar
     for fc in [fc for fc in anim.action_fcurves(recon) if fc.data_path.endswith(f'["{ERROR_PROP}"]')]:
         owner.fcurves.remove(fc)
     frames = frame_start + np.arange(errors.shape[0]) / fps * takes.scene_fps(scene)
-    for j, name in enumerate(model.skeleton.JOINT_NAMES):
+    for j, name in enumerate(rig.bone_names(recon)):
         anim.write_channels(owner, f'pose.bones["{name}"]["{ERROR_PROP}"]', frames, errors[:, j:j + 1], group=name)
 
 
@@ -174,7 +174,7 @@ def setup_comparison(scene: bpy.types.Scene, result: Any, gt_motion: Any, *, nam
     made = []
     try:
         recon, _action = rig.add_result(scene, result, name=name, frame_start=frame_start, proxy_mesh=proxy_mesh,
-                                        body=recon_body)
+                                        body=recon_body, rig_options=rig.SMPL_RIG)  # the metrics' joint names
         made.append(recon.users_collection[0])
         gt = ghost.add_ghost(scene, gt_motion, name=f"{name} ground truth", frame_start=frame_start, body=gt_body,
                              proxy_mesh=proxy_mesh, wire=wire, in_front=in_front)
@@ -245,8 +245,8 @@ def skin_weights(body: bpy.types.Object) -> np.ndarray:
     hit = _WEIGHTS.get(key)
     if hit is not None and hit[0] == len(mesh.vertices):
         return hit[1]
-    col = {vg.index: model.skeleton.JOINT_NAMES.index(vg.name) for vg in body.vertex_groups
-           if vg.name in model.skeleton.JOINT_NAMES}
+    names = list(rig.bone_names(body.parent)) if body.parent is not None else list(model.skeleton.JOINT_NAMES)
+    col = {vg.index: names.index(vg.name) for vg in body.vertex_groups if vg.name in names}
     w = np.zeros((len(mesh.vertices), model.skeleton.NUM_JOINTS))
     for v in mesh.vertices:
         for g in v.groups:
@@ -261,8 +261,8 @@ def skin_weights(body: bpy.types.Object) -> np.ndarray:
 # Showing a frame
 
 def settings(scene: bpy.types.Scene) -> tuple[float, float, str, bool]:
-    """(min cm, max cm, colour map name, colour the bones) from Scene.mmd, with defaults."""
-    s = getattr(scene, "mmd", None)
+    """(min cm, max cm, colour map name, colour the bones) from Scene.vr_mocap, with defaults."""
+    s = getattr(scene, "vr_mocap", None)
     if s is None:
         return DEFAULT_RANGE[0], DEFAULT_RANGE[1], "viridis", True
     lo, hi = float(s.heatmap_min), float(s.heatmap_max)
@@ -307,8 +307,7 @@ def update_object(scene: bpy.types.Scene, obj: bpy.types.Object, frame: float | 
 
 
 def ordered_bones(obj: bpy.types.Object) -> list[bpy.types.PoseBone]:
-    names = model.skeleton.JOINT_NAMES
-    return [obj.pose.bones[n] for n in names]
+    return [obj.pose.bones[n] for n in rig.bone_names(obj)]
 
 
 def update_scene(scene: bpy.types.Scene) -> None:

@@ -9,7 +9,7 @@ from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from . import ghost, heatmap, pipeline, preferences, rig, takes
 from .ops_import import report_error
-from .ops_run import MMD_OT_run, _action_name
+from .ops_run import VRMOCAP_OT_run, _action_name
 from .properties import RUN_DEVICE_ITEMS
 from .model_api import model
 
@@ -45,11 +45,11 @@ def _select(context: bpy.types.Context, obj: bpy.types.Object) -> None:
     context.view_layer.objects.active = obj
 
 
-class MMD_OT_benchmark(bpy.types.Operator, ImportHelper):
+class VRMOCAP_OT_benchmark(bpy.types.Operator, ImportHelper):
     """Benchmark mode in one click: load a ground-truth motion (AMASS .npz or full-body BVH), synthesise
     the headset and controller tracking from it, reconstruct, and show both bodies with the error heatmap"""
 
-    bl_idname = "mmd.benchmark"
+    bl_idname = "vrmocap.benchmark"
     bl_label = "Benchmark Ground Truth"
     bl_options = {"REGISTER", "UNDO"}
 
@@ -62,8 +62,8 @@ class MMD_OT_benchmark(bpy.types.Operator, ImportHelper):
             take = pipeline.load_motion_take(self.filepath)
             coll = takes.add_take(scene, take)
             made.append(coll)
-            scene.mmd.take = coll
-            s = scene.mmd
+            scene.vr_mocap.take = coll
+            s = scene.vr_mocap
             _rb, body, notes = heatmap.bodies(take.ground_truth, preferences.settings(context).smpl_models)
             for w in notes:
                 self.report({"WARNING"}, w)
@@ -79,17 +79,17 @@ class MMD_OT_benchmark(bpy.types.Operator, ImportHelper):
         # the reconstruction runs like Run MMD (modal with progress in the UI, synchronous headless)
         try:
             if bpy.app.background or context.window is None:
-                return bpy.ops.mmd.run_compare(take=coll.name)
-            return bpy.ops.mmd.run_compare("INVOKE_DEFAULT", take=coll.name)
+                return bpy.ops.vrmocap.run_compare(take=coll.name)
+            return bpy.ops.vrmocap.run_compare("INVOKE_DEFAULT", take=coll.name)
         except RuntimeError as ex:  # its own report, re-raised by bpy.ops in background mode
             self.report({"ERROR"}, " ".join(str(ex).replace("Error:", "").split()))
             return {"CANCELLED"}
 
 
-class MMD_OT_run_compare(bpy.types.Operator):
+class VRMOCAP_OT_run_compare(bpy.types.Operator):
     """Reconstruct a ground-truth take and score it against its ghost (heatmap, metrics)"""
 
-    bl_idname = "mmd.run_compare"
+    bl_idname = "vrmocap.run_compare"
     bl_label = "Run MMD and Compare"
     bl_options = {"REGISTER", "UNDO"}
     # Run MMD's options and its worker / modal machinery, reused as they are (a registered operator cannot
@@ -103,18 +103,18 @@ class MMD_OT_run_compare(bpy.types.Operator):
 
     _job = None
     _timer = None
-    poll = MMD_OT_run.poll
-    execute = MMD_OT_run.execute
-    invoke = MMD_OT_run.invoke
-    modal = MMD_OT_run.modal
-    cancel = MMD_OT_run.cancel
-    _fill_from_scene = MMD_OT_run._fill_from_scene
-    _end = MMD_OT_run._end
-    _status = MMD_OT_run._status
+    poll = VRMOCAP_OT_run.poll
+    execute = VRMOCAP_OT_run.execute
+    invoke = VRMOCAP_OT_run.invoke
+    modal = VRMOCAP_OT_run.modal
+    cancel = VRMOCAP_OT_run.cancel
+    _fill_from_scene = VRMOCAP_OT_run._fill_from_scene
+    _end = VRMOCAP_OT_run._end
+    _status = VRMOCAP_OT_run._status
 
     def _prepare(self, context: bpy.types.Context):
-        job = MMD_OT_run._prepare(self, context)
-        coll = bpy.data.collections.get(self.take) if self.take else context.scene.mmd.take
+        job = VRMOCAP_OT_run._prepare(self, context)
+        coll = bpy.data.collections.get(self.take) if self.take else context.scene.vr_mocap.take
         self._coll = coll
         self._ghost = _take_ghost(context.scene, coll)
         if self._ghost is None:
@@ -125,9 +125,9 @@ class MMD_OT_run_compare(bpy.types.Operator):
 
     def _finish(self, context: bpy.types.Context, job) -> set[str]:
         if job.error is not None or job.cancel_event.is_set():
-            return MMD_OT_run._finish(self, context, job)
+            return VRMOCAP_OT_run._finish(self, context, job)
         scene = context.scene
-        result = job.result
+        result = job.result[1]  # (result, raw, calibration, report): the benchmark scores the model's own output
         try:
             start = takes.frame_start_of(self._coll)
             evaluation = pipeline.evaluate_result(result, self._take.ground_truth)
@@ -137,7 +137,8 @@ class MMD_OT_run_compare(bpy.types.Operator):
                                                              preferences.settings(context).smpl_models)
                 evaluation.warnings += notes
             obj, _action = rig.add_result(scene, result, name=_action_name(self._take), frame_start=start,
-                                          proxy_mesh=scene.mmd.proxy_mesh, body=recon_body)
+                                          proxy_mesh=scene.vr_mocap.proxy_mesh, body=recon_body,
+                                          rig_options=rig.SMPL_RIG)  # the benchmark compares SMPL joints
             heatmap.attach(scene, obj, self._ghost, evaluation, start, source=self._take.source)
         except Exception as ex:
             return report_error(self, ex)
@@ -151,11 +152,11 @@ class MMD_OT_run_compare(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class MMD_OT_import_ground_truth(bpy.types.Operator, ImportHelper):
+class VRMOCAP_OT_import_ground_truth(bpy.types.Operator, ImportHelper):
     """Import a ground-truth motion (AMASS .npz or full-body BVH) as a ghost armature aligned with the
     active reconstruction, and score the reconstruction against it"""
 
-    bl_idname = "mmd.import_ground_truth"
+    bl_idname = "vrmocap.import_ground_truth"
     bl_label = "Import Ground Truth"
     bl_options = {"REGISTER", "UNDO"}
 
@@ -171,7 +172,7 @@ class MMD_OT_import_ground_truth(bpy.types.Operator, ImportHelper):
             motion = pipeline.load_ground_truth(self.filepath)
             stored = rig.stored_motion(recon) if recon is not None else None
             start = stored[1] if stored is not None else float(scene.frame_current)
-            s = scene.mmd
+            s = scene.vr_mocap
             body = None
             if preferences.settings(context).smpl_models:
                 _rb, body, notes = heatmap.bodies(motion, preferences.settings(context).smpl_models)
@@ -218,10 +219,10 @@ def _target_reconstruction(context: bpy.types.Context, name: str) -> bpy.types.O
     return found[0] if len(found) == 1 else None
 
 
-class MMD_OT_compare(bpy.types.Operator):
+class VRMOCAP_OT_compare(bpy.types.Operator):
     """Score a reconstruction against a ground-truth ghost again (heatmap, metrics)"""
 
-    bl_idname = "mmd.compare"
+    bl_idname = "vrmocap.compare"
     bl_label = "Score Against Ground Truth"
     bl_options = {"REGISTER", "UNDO"}
 
@@ -257,10 +258,10 @@ class MMD_OT_compare(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class MMD_OT_jump_worst_frame(bpy.types.Operator):
+class VRMOCAP_OT_jump_worst_frame(bpy.types.Operator):
     """Go to the frame with the highest mean joint error"""
 
-    bl_idname = "mmd.jump_worst_frame"
+    bl_idname = "vrmocap.jump_worst_frame"
     bl_label = "Jump to Worst Frame"
     bl_options = {"REGISTER"}
 
@@ -293,10 +294,10 @@ class _HeatmapExport(ExportHelper):
         return super().invoke(context, event)
 
 
-class MMD_OT_export_errors(bpy.types.Operator, _HeatmapExport):
+class VRMOCAP_OT_export_errors(bpy.types.Operator, _HeatmapExport):
     """Export the per-frame per-joint position errors (cm) as CSV"""
 
-    bl_idname = "mmd.export_errors"
+    bl_idname = "vrmocap.export_errors"
     bl_label = "Export Errors (CSV)"
     filename_ext = ".csv"
     suffix = "_errors"
@@ -311,10 +312,10 @@ class MMD_OT_export_errors(bpy.types.Operator, _HeatmapExport):
         return {"FINISHED"}
 
 
-class MMD_OT_export_summary(bpy.types.Operator, _HeatmapExport):
+class VRMOCAP_OT_export_summary(bpy.types.Operator, _HeatmapExport):
     """Export the take's metrics (model.eval.evaluate's keys), worst joints and frames as JSON"""
 
-    bl_idname = "mmd.export_summary"
+    bl_idname = "vrmocap.export_summary"
     bl_label = "Export Summary (JSON)"
     filename_ext = ".json"
     suffix = "_summary"
@@ -329,12 +330,12 @@ class MMD_OT_export_summary(bpy.types.Operator, _HeatmapExport):
         return {"FINISHED"}
 
 
-CLASSES = (MMD_OT_benchmark, MMD_OT_run_compare, MMD_OT_import_ground_truth, MMD_OT_compare,
-           MMD_OT_jump_worst_frame, MMD_OT_export_errors, MMD_OT_export_summary)
+CLASSES = (VRMOCAP_OT_benchmark, VRMOCAP_OT_run_compare, VRMOCAP_OT_import_ground_truth, VRMOCAP_OT_compare,
+           VRMOCAP_OT_jump_worst_frame, VRMOCAP_OT_export_errors, VRMOCAP_OT_export_summary)
 
 
 def menu_import(self: bpy.types.Menu, _context: bpy.types.Context) -> None:
-    self.layout.operator(MMD_OT_benchmark.bl_idname, text="Benchmark Ground Truth for MMD (.npz, .bvh)")
+    self.layout.operator(VRMOCAP_OT_benchmark.bl_idname, text="Benchmark Ground Truth for MMD (.npz, .bvh)")
 
 
 _register_classes, _unregister_classes = bpy.utils.register_classes_factory(CLASSES)

@@ -29,6 +29,9 @@ TIME_UNIT_ITEMS = [("AUTO", "Auto", "Detect from the column name or sample spaci
 OFFSET_ITEMS = [("NONE", "None", "The file already holds head and wrist joint poses"),
                 ("QUEST", "Meta Quest", "Quest HMD + controller grip poses -> head and wrist joints"),
                 ("INDEX", "Valve Index / Vive", "OpenVR HMD + raw controller poses -> head and wrist joints")]
+# files: detect them by default (model/tracking/detect.py; the report says what was chosen)
+FILE_OFFSET_ITEMS = [("AUTO", "Auto", "Detect from the file: header, joint or device poses, a calibration T-pose, "
+                                      "device names, head-to-hand geometry"), *OFFSET_ITEMS]
 
 
 def report_error(op: bpy.types.Operator, ex: BaseException, path: str | Path | None = None) -> set[str]:
@@ -41,14 +44,14 @@ def report_error(op: bpy.types.Operator, ex: BaseException, path: str | Path | N
 
 def _finish_import(context: bpy.types.Context, take: pipeline.Take) -> bpy.types.Collection:
     coll = takes.add_take(context.scene, take)
-    context.scene.mmd.take = coll
+    context.scene.vr_mocap.take = coll
     return coll
 
 
-class MMD_OT_import_tracking(bpy.types.Operator, ImportHelper):
+class VRMOCAP_OT_import_tracking(bpy.types.Operator, ImportHelper):
     """Import a VR tracking recording (head + two controllers) as the input of Run MMD"""
 
-    bl_idname = "mmd.import_tracking"
+    bl_idname = "vrmocap.import_tracking"
     bl_label = "Import Tracking"
     bl_options = {"REGISTER", "UNDO", "PRESET"}
 
@@ -56,7 +59,7 @@ class MMD_OT_import_tracking(bpy.types.Operator, ImportHelper):
     convention: bpy.props.EnumProperty(name="Convention", items=CONVENTION_ITEMS, default="AUTO")
     units: bpy.props.EnumProperty(name="Units", items=UNIT_ITEMS, default="AUTO")
     time_units: bpy.props.EnumProperty(name="Time Units", items=TIME_UNIT_ITEMS, default="AUTO")
-    offsets: bpy.props.EnumProperty(name="Offsets", items=OFFSET_ITEMS, default="NONE")
+    offsets: bpy.props.EnumProperty(name="Offsets", items=FILE_OFFSET_ITEMS, default="AUTO")
 
     def loader_options(self) -> dict[str, object]:
         return {"convention": self.convention.lower(), "units": self.units.lower(),
@@ -70,14 +73,16 @@ class MMD_OT_import_tracking(bpy.types.Operator, ImportHelper):
             return report_error(self, ex, self.filepath)
         for w in take.warnings:
             self.report({"WARNING"}, f"{Path(self.filepath).name}: {w}")
+        if pipeline.detection_line(take):
+            self.report({"INFO"}, f"Detected: {pipeline.detection_line(take)}")
         self.report({"INFO"}, f"Imported {take.num_frames} frames ({take.duration:.1f} s) into {coll.name}")
         return {"FINISHED"}
 
 
-class MMD_OT_import_objects(bpy.types.Operator):
+class VRMOCAP_OT_import_objects(bpy.types.Operator):
     """Use three animated scene objects (head, left and right controller) over the scene frame range"""
 
-    bl_idname = "mmd.import_objects"
+    bl_idname = "vrmocap.import_objects"
     bl_label = "Tracking From Objects"
     bl_options = {"REGISTER", "UNDO"}
 
@@ -89,7 +94,7 @@ class MMD_OT_import_objects(bpy.types.Operator):
                                        description="How the objects' local axes sit on the devices")
 
     def invoke(self, context: bpy.types.Context, _event: bpy.types.Event) -> set[str]:
-        s = context.scene.mmd
+        s = context.scene.vr_mocap
         for prop, obj in (("head", s.head_object), ("left", s.left_object), ("right", s.right_object)):
             if not getattr(self, prop) and obj is not None:
                 setattr(self, prop, obj.name)
@@ -117,7 +122,7 @@ class MMD_OT_import_objects(bpy.types.Operator):
                                                offsets=self.offsets.lower(),
                                                convention=self.convention.lower())
             takes_coll = takes.add_take(scene, take, frame_start=scene.frame_start)
-            scene.mmd.take = takes_coll
+            scene.vr_mocap.take = takes_coll
         except Exception as ex:
             return report_error(self, ex)
         self.report({"INFO"}, f"Sampled {take.num_frames} frames from {', '.join(o.name for o in objs)}")
@@ -152,10 +157,10 @@ def sample_world_matrices(context: bpy.types.Context, objects: list[bpy.types.Ob
     return times, mats
 
 
-class MMD_OT_calibrate_tpose(bpy.types.Operator):
+class VRMOCAP_OT_calibrate_tpose(bpy.types.Operator):
     """Re-derive the headset / controller offsets from a frame where the user stands in a T-pose"""
 
-    bl_idname = "mmd.calibrate_tpose"
+    bl_idname = "vrmocap.calibrate_tpose"
     bl_label = "Calibrate From T-Pose Frame"
     bl_options = {"REGISTER", "UNDO"}
 
@@ -164,11 +169,11 @@ class MMD_OT_calibrate_tpose(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context: bpy.types.Context) -> bool:
-        return takes.is_take(context.scene.mmd.take)
+        return takes.is_take(context.scene.vr_mocap.take)
 
     def execute(self, context: bpy.types.Context) -> set[str]:
         scene = context.scene
-        coll = scene.mmd.take
+        coll = scene.vr_mocap.take
         try:
             if not takes.is_take(coll):
                 raise model.InputError("no tracking take: import a tracking file first")
@@ -183,10 +188,10 @@ class MMD_OT_calibrate_tpose(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class MMD_OT_import_amass(bpy.types.Operator, ImportHelper):
+class VRMOCAP_OT_import_amass(bpy.types.Operator, ImportHelper):
     """Benchmark mode: import an AMASS .npz motion and synthesise the VR input from it"""
 
-    bl_idname = "mmd.import_amass"
+    bl_idname = "vrmocap.import_amass"
     bl_label = "Import AMASS Ground Truth"
     bl_options = {"REGISTER", "UNDO"}
 
@@ -203,7 +208,7 @@ class MMD_OT_import_amass(bpy.types.Operator, ImportHelper):
             if self.show_ground_truth:
                 gt = take.ground_truth
                 res = model.Motion(gt.local_rot, gt.trans, float(gt.fps), source=take.name)
-                rig.add_result(scene, res, name=f"{take.name} ground truth", proxy_mesh=scene.mmd.proxy_mesh,
+                rig.add_result(scene, res, name=f"{take.name} ground truth", proxy_mesh=scene.vr_mocap.proxy_mesh,
                                gender=gt.gender if gt.gender in ("male", "female", "neutral") else "male")
         except Exception as ex:
             for coll in made:
@@ -213,12 +218,12 @@ class MMD_OT_import_amass(bpy.types.Operator, ImportHelper):
         return {"FINISHED"}
 
 
-CLASSES = (MMD_OT_import_tracking, MMD_OT_import_objects, MMD_OT_calibrate_tpose, MMD_OT_import_amass)
+CLASSES = (VRMOCAP_OT_import_tracking, VRMOCAP_OT_import_objects, VRMOCAP_OT_calibrate_tpose, VRMOCAP_OT_import_amass)
 
 
 def menu_import(self: bpy.types.Menu, _context: bpy.types.Context) -> None:
-    self.layout.operator(MMD_OT_import_tracking.bl_idname, text="VR Tracking for MMD (.csv, .jsonl, .bvh)")
-    self.layout.operator(MMD_OT_import_amass.bl_idname, text="AMASS Ground Truth for MMD (.npz)")
+    self.layout.operator(VRMOCAP_OT_import_tracking.bl_idname, text="VR Tracking for MMD (.csv, .jsonl, .bvh)")
+    self.layout.operator(VRMOCAP_OT_import_amass.bl_idname, text="AMASS Ground Truth for MMD (.npz)")
 
 
 _register_classes, _unregister_classes = bpy.utils.register_classes_factory(CLASSES)

@@ -22,10 +22,15 @@ def install_commands(target: Path, variant: str, python: str | None = None) -> l
     return cmds
 
 
-class MMD_OT_install_torch(bpy.types.Operator):
+def online_access_allowed() -> bool:
+    """bpy.app.online_access: the user's "Allow Online Access" (Blender 4.2+; older Blenders have no switch)."""
+    return bool(getattr(bpy.app, "online_access", True))
+
+
+class VRMOCAP_OT_install_torch(bpy.types.Operator):
     """Download and install PyTorch into a folder this extension owns (needs internet; can take minutes)"""
 
-    bl_idname = "mmd.install_torch"
+    bl_idname = "vrmocap.install_torch"
     bl_label = "Install PyTorch"
     bl_options = {"REGISTER", "INTERNAL"}
 
@@ -65,7 +70,18 @@ class MMD_OT_install_torch(bpy.types.Operator):
         self.report({"INFO"}, f"PyTorch {info.version} installed into {self._target}")
         return {"FINISHED"}
 
+    def _refuse_offline(self) -> bool:
+        """Blender's "Allow Online Access" is off (or overridden by --offline-mode): no download at all."""
+        if online_access_allowed():
+            return False
+        self.report({"ERROR"}, "Install PyTorch needs to download it, but online access is disabled "
+                               "(Preferences > System > Network > Allow Online Access); nothing was started. "
+                               "Or point Existing PyTorch at a site-packages that has torch")
+        return True
+
     def execute(self, context: bpy.types.Context) -> set[str]:
+        if self._refuse_offline():
+            return {"CANCELLED"}
         try:
             self._start(context)
             while True:
@@ -80,6 +96,8 @@ class MMD_OT_install_torch(bpy.types.Operator):
     def invoke(self, context: bpy.types.Context, _event: bpy.types.Event) -> set[str]:
         if bpy.app.background or context.window is None:
             return self.execute(context)
+        if self._refuse_offline():
+            return {"CANCELLED"}
         try:
             self._start(context)
         except OSError as ex:
@@ -116,10 +134,10 @@ def _last_line(path: Path) -> str:
     return lines[-1] if lines else ""
 
 
-class MMD_OT_check_torch(bpy.types.Operator):
+class VRMOCAP_OT_check_torch(bpy.types.Operator):
     """Import PyTorch now and list the devices it can use"""
 
-    bl_idname = "mmd.check_torch"
+    bl_idname = "vrmocap.check_torch"
     bl_label = "Check PyTorch"
     bl_options = {"REGISTER", "INTERNAL"}
 
@@ -135,7 +153,7 @@ class MMD_OT_check_torch(bpy.types.Operator):
         return {"FINISHED"}
 
 
-CLASSES = (MMD_OT_install_torch, MMD_OT_check_torch)
+CLASSES = (VRMOCAP_OT_install_torch, VRMOCAP_OT_check_torch)
 
 
 register, unregister = bpy.utils.register_classes_factory(CLASSES)

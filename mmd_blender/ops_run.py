@@ -19,10 +19,10 @@ from .properties import RUN_DEVICE_ITEMS
 _RUN_OPTIONS = ("steps", "seed", "overlap", "device")
 
 
-class MMD_OT_run(bpy.types.Operator):
+class VRMOCAP_OT_run(bpy.types.Operator):
     """Reconstruct a full-body SMPL animation from the active tracking take (Esc cancels)"""
 
-    bl_idname = "mmd.run"
+    bl_idname = "vrmocap.run"
     bl_label = "Run MMD"
     bl_options = {"REGISTER", "UNDO"}
 
@@ -38,13 +38,13 @@ class MMD_OT_run(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context: bpy.types.Context) -> bool:
-        return context.scene is not None and hasattr(context.scene, "mmd")
+        return context.scene is not None and hasattr(context.scene, "vr_mocap")
 
     # ---- setup shared by both paths
 
     def _fill_from_scene(self, context: bpy.types.Context) -> None:
-        """Options not given to the operator come from the panel (Scene.mmd)."""
-        s = context.scene.mmd
+        """Options not given to the operator come from the panel (Scene.vr_mocap)."""
+        s = context.scene.vr_mocap
         for name in _RUN_OPTIONS:
             if not self.properties.is_property_set(name):
                 setattr(self, name, getattr(s, name))
@@ -53,7 +53,7 @@ class MMD_OT_run(bpy.types.Operator):
         """Validate everything that can fail fast, then build the job (not started)."""
         deps.require_torch()
         scene = context.scene
-        coll = bpy.data.collections.get(self.take) if self.take else scene.mmd.take
+        coll = bpy.data.collections.get(self.take) if self.take else scene.vr_mocap.take
         if self.take and coll is None:
             raise model.InputError(f"no collection named {self.take!r}")
         if not takes.is_take(coll):
@@ -68,11 +68,18 @@ class MMD_OT_run(bpy.types.Operator):
         seed = self.seed
         weights = prefs.weights or None
         self._take = take
+        s = scene.vr_mocap
+        active = context.view_layer.objects.active if context.view_layer else None
+        self._target = active if s.onto_selected and rig.is_ours(active) else None
+        finish = pipeline.Finish(calibrate=s.calibrate, height=s.performer_height or None, feet=s.feet, pin=s.pin,
+                                 smooth_s=s.smooth_sigma if s.smooth else 0.0)
+        if self._target is not None:  # keyed for that rig's own skeleton
+            finish.scale, finish.height = rig.scale_of(self._target), None
 
         def work(progress, cancel):
             rec = pipeline.reconstructor(weights, device)
-            return pipeline.reconstruct(take, rec, steps=steps, seed=seed, overlap=overlap, progress=progress,
-                                        cancel=cancel)
+            return pipeline.run_take(take, rec, finish, steps=steps, seed=seed, overlap=overlap, progress=progress,
+                                     cancel=cancel)
 
         return jobs.Job(work, name="mmd-run")
 
@@ -86,13 +93,27 @@ class MMD_OT_run(bpy.types.Operator):
         if job.cancel_event.is_set():
             self.report({"WARNING"}, "MMD cancelled: nothing was written")
             return {"CANCELLED"}
-        result = job.result
+        result, raw, cal, report = job.result
         scene = context.scene
+        s = scene.vr_mocap
+        keys = {"in_place": s.in_place, "reduce_tol": s.key_tolerance if s.reduce_keys else None,
+                "raw": raw if raw is not result else None, "raw_action": s.smooth or s.reduce_keys}
         try:
             name = _action_name(self._take)
-            obj, action = rig.add_result(scene, result, name=name, proxy_mesh=scene.mmd.proxy_mesh)
+            target = getattr(self, "_target", None)
+            if target is not None and target.name in scene.objects:
+                obj = target
+                action = rig.key_result(scene, obj, result, name=name, **keys)
+            else:
+                obj, action = rig.add_result(scene, result, name=name, proxy_mesh=s.proxy_mesh,
+                                             rig_options={"naming": s.naming.lower(), "root": s.root_bone}, **keys)
         except Exception as ex:
             return report_error(self, ex)
+        for line in pipeline.finish_lines(self._take, result, cal, report):
+            if line.startswith("warning:"):
+                self.report({"WARNING"}, line[len("warning: "):])
+            else:
+                self.report({"INFO"}, f"MMD: {line}")
         for o in context.view_layer.objects:
             o.select_set(False)
         obj.select_set(True)
@@ -181,7 +202,7 @@ def _action_name(take: pipeline.Take) -> str:
     return take.name
 
 
-CLASSES = (MMD_OT_run,)
+CLASSES = (VRMOCAP_OT_run,)
 
 
 register, unregister = bpy.utils.register_classes_factory(CLASSES)

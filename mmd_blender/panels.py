@@ -1,4 +1,7 @@
-"""The MMD tab in the 3D viewport sidebar (and its Heatmap & Metrics sub-panel)."""
+"""The "VR Mocap" tab in the 3D viewport sidebar (and its sub-panels).
+
+Not "MMD": mmd_tools (the MikuMikuDance add-on) owns that tab, its operators are mmd_tools.* and it registers
+Object.mmd_root / mmd_type ...; ours are the "VR Mocap" tab, vrmocap.* operators and Scene.vr_mocap."""
 from __future__ import annotations
 
 import bpy
@@ -12,41 +15,41 @@ PANEL_METRICS = ("mpjre", "mpjpe", "mpjve", "hand_pe", "upper_pe", "lower_pe", "
 
 
 class _Sidebar:
-    """Where the add-on's panels live: the 3D viewport's sidebar, tab "MMD"."""
+    """Where the add-on's panels live: the 3D viewport's sidebar, tab "VR Mocap"."""
 
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
-    bl_category = "MMD"
+    bl_category = "VR Mocap"
 
 
-class MMD_PT_main(_Sidebar, bpy.types.Panel):
-    bl_label = "MMD"
-    bl_idname = "MMD_PT_main"
+class VRMOCAP_PT_main(_Sidebar, bpy.types.Panel):
+    bl_label = "MMD for Blender"
+    bl_idname = "VRMOCAP_PT_main"
 
     def draw(self, context: bpy.types.Context) -> None:
         layout = self.layout
-        s = context.scene.mmd
+        s = context.scene.vr_mocap
         if not deps.torch_info().available:
             box = layout.box()
             box.label(text="PyTorch missing", icon="ERROR")
             box.operator("preferences.addon_show", text="Open Preferences").module = __package__
         col = layout.column(align=True)
         col.label(text="Input")
-        col.operator("mmd.import_tracking", icon="IMPORT")
-        col.operator("mmd.import_amass", icon="ARMATURE_DATA")
-        col.operator("mmd.benchmark", icon="EXPERIMENTAL")
+        col.operator("vrmocap.import_tracking", icon="IMPORT")
+        col.operator("vrmocap.import_amass", icon="ARMATURE_DATA")
+        col.operator("vrmocap.benchmark", icon="EXPERIMENTAL")
         box = layout.box()
         box.prop(s, "head_object")
         box.prop(s, "left_object")
         box.prop(s, "right_object")
-        op = box.operator("mmd.import_objects", icon="OBJECT_DATA")
+        op = box.operator("vrmocap.import_objects", icon="OBJECT_DATA")
         for prop, obj in (("head", s.head_object), ("left", s.left_object), ("right", s.right_object)):
             setattr(op, prop, obj.name if obj else "")
         layout.prop(s, "take")
         if takes.is_take(s.take):
             d = s.take[takes.PROP]
             layout.label(text=f"{int(d['frames'])} frames at {float(d['fps']):g} fps ({d['kind']})")
-            layout.operator("mmd.calibrate_tpose", icon="OUTLINER_OB_ARMATURE")
+            layout.operator("vrmocap.calibrate_tpose", icon="OUTLINER_OB_ARMATURE")
         col = layout.column()
         col.label(text="Reconstruction")
         col.prop(s, "steps")
@@ -56,7 +59,7 @@ class MMD_PT_main(_Sidebar, bpy.types.Panel):
         col.prop(s, "proxy_mesh")
         row = layout.row()
         row.scale_y = 1.5
-        row.operator("mmd.run", icon="PLAY")
+        row.operator("vrmocap.run", icon="PLAY")
 
 
 def metric_rows(metrics: dict) -> list[tuple[str, str]]:
@@ -69,18 +72,18 @@ def metric_rows(metrics: dict) -> list[tuple[str, str]]:
     return rows
 
 
-class MMD_PT_heatmap(_Sidebar, bpy.types.Panel):
+class VRMOCAP_PT_heatmap(_Sidebar, bpy.types.Panel):
     bl_label = "Ground Truth & Heatmap"
-    bl_idname = "MMD_PT_heatmap"
-    bl_parent_id = "MMD_PT_main"
+    bl_idname = "VRMOCAP_PT_heatmap"
+    bl_parent_id = "VRMOCAP_PT_main"
 
     def draw(self, context: bpy.types.Context) -> None:
         layout = self.layout
-        s = context.scene.mmd
+        s = context.scene.vr_mocap
         obj = heatmap.active_heatmap(context)
         row = layout.row(align=True)
-        row.operator("mmd.import_ground_truth", icon="IMPORT")
-        row.operator("mmd.compare", text="", icon="FILE_REFRESH")
+        row.operator("vrmocap.import_ground_truth", icon="IMPORT")
+        row.operator("vrmocap.compare", text="", icon="FILE_REFRESH")
         row = layout.row(align=True)
         row.prop(s, "ghost_wire", toggle=True)
         row.prop(s, "ghost_in_front", toggle=True)
@@ -106,7 +109,7 @@ class MMD_PT_heatmap(_Sidebar, bpy.types.Panel):
                        f"-{heatmap.scene_frame(obj, context.scene, b)} ({summary['worst_range_cm']:.2f} cm)")
         box.label(text=f"Worst frame: {heatmap.scene_frame(obj, context.scene, summary['worst_frame'])} "
                        f"({summary['worst_frame_cm']:.2f} cm)")
-        box.operator("mmd.jump_worst_frame", icon="TIME")
+        box.operator("vrmocap.jump_worst_frame", icon="TIME")
         now = heatmap.frame_errors(obj, context.scene)
         if now is not None:
             box.label(text=f"This frame: mean {float(now.mean()):.2f} cm, max {float(now.max()):.2f} cm")
@@ -120,8 +123,8 @@ class MMD_PT_heatmap(_Sidebar, bpy.types.Panel):
         col.prop(s, "heatmap_bones")
         draw_legend(layout, s)
         row = layout.row(align=True)
-        row.operator("mmd.export_errors", icon="EXPORT")
-        row.operator("mmd.export_summary", icon="EXPORT")
+        row.operator("vrmocap.export_errors", icon="EXPORT")
+        row.operator("vrmocap.export_summary", icon="EXPORT")
 
 
 def legend_labels(lo: float, hi: float, steps: int = LEGEND_STEPS) -> tuple[str, str, str]:
@@ -142,7 +145,61 @@ def draw_legend(layout: bpy.types.UILayout, s: "bpy.types.PropertyGroup") -> Non
     col.label(text=note)
 
 
-CLASSES = (MMD_PT_main, MMD_PT_heatmap)
+class VRMOCAP_PT_retarget(_Sidebar, bpy.types.Panel):
+    """Retarget the result onto your own character (body in ops_retarget.draw_panel)."""
+
+    bl_label = "Retarget onto Your Character"
+    bl_idname = "VRMOCAP_PT_retarget"
+    bl_parent_id = "VRMOCAP_PT_main"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context: bpy.types.Context) -> None:
+        from . import ops_retarget
+
+        ops_retarget.draw_panel(self.layout, context)
+
+
+class VRMOCAP_PT_cleanup(_Sidebar, bpy.types.Panel):
+    """How Run turns the model's output into the animation: performer size, pins, feet, smoothing, keys, rig."""
+
+    bl_label = "Performer, Cleanup & Rig"
+    bl_idname = "VRMOCAP_PT_cleanup"
+    bl_parent_id = "VRMOCAP_PT_main"
+
+    def draw(self, context: bpy.types.Context) -> None:
+        layout = self.layout
+        s = context.scene.vr_mocap
+        col = layout.column(align=True)
+        col.prop(s, "calibrate")
+        sub = col.row()
+        sub.active = s.calibrate
+        sub.prop(s, "performer_height")
+        col = layout.column(align=True)
+        col.prop(s, "pin")
+        col.prop(s, "feet")
+        row = col.row(align=True)
+        row.prop(s, "smooth")
+        sub = row.row()
+        sub.active = s.smooth
+        sub.prop(s, "smooth_sigma", text="")
+        row = col.row(align=True)
+        row.prop(s, "reduce_keys")
+        sub = row.row()
+        sub.active = s.reduce_keys
+        sub.prop(s, "key_tolerance", text="")
+        col = layout.column(align=True)
+        col.prop(s, "naming")
+        col.prop(s, "root_bone")
+        col.prop(s, "in_place")
+        col.prop(s, "onto_selected")
+        from . import rig
+
+        active = context.view_layer.objects.active if context.view_layer else None
+        if s.onto_selected and rig.is_ours(active):
+            layout.label(text=f"Run adds a new action to {active.name}", icon="ACTION")
+
+
+CLASSES = (VRMOCAP_PT_main, VRMOCAP_PT_heatmap, VRMOCAP_PT_cleanup, VRMOCAP_PT_retarget)
 
 
 register, unregister = bpy.utils.register_classes_factory(CLASSES)

@@ -39,6 +39,7 @@ class Take:
     kind: str = "tracking"             # or "ground_truth" (benchmark mode: input synthesised by FK)
     warnings: list[str] = field(default_factory=list)
     ground_truth: Any = None           # model.body.motion.Motion in benchmark mode
+    info: dict = field(default_factory=dict)  # what the loader detected (Tracking.info: convention, offsets, ...)
 
     @property
     def num_frames(self) -> int:
@@ -75,14 +76,32 @@ def take_from_raw(raw: Any, offsets: Any, name: str, source: str) -> Take:
                 offsets=off.to_dict(), warnings=warnings)
 
 
-def load_tracking_take(path: str | Path, *, offsets: Any = "none", **options: Any) -> Take:
-    """A tracking file (CSV/TSV/JSONL/BVH) -> Take; options go to model.tracking.recording.load_tracking."""
+def load_tracking_take(path: str | Path, *, offsets: Any = "auto", **options: Any) -> Take:
+    """A tracking file (CSV/TSV/JSONL/BVH) -> Take; options go to model.tracking.recording.load_tracking.
+
+    offsets="auto" (the default) detects them (model/tracking/detect.py); ``Take.info`` says what was
+    chosen and how sure (``detection_line``)."""
     deps.require_torch()
     path = Path(path)
     opts = {k: v for k, v in options.items() if v is not None}
     opts.setdefault("fps", MODEL_FPS)
-    raw = model.load_tracking(path, offsets="none", **opts)
-    return take_from_raw(raw, offsets, path.stem, str(path))
+    if isinstance(offsets, str) and offsets == "auto":
+        trk = model.load_tracking(path, offsets="auto", **opts)
+        take = take_from_raw(model.remove_offsets(trk), trk.info["offsets_matrices"], path.stem, str(path))
+        take.info = dict(trk.info)
+    else:
+        raw = model.load_tracking(path, offsets="none", **opts)
+        take = take_from_raw(raw, offsets, path.stem, str(path))
+        take.info = {**raw.info, "offsets": model.Offsets.from_dict(take.offsets).name, "offsets_how": "given"}
+    take.warnings = list(dict.fromkeys(take.warnings))  # a T-pose note is both a loader warning and an offsets note
+    return take
+
+
+def detection_line(take: Take) -> str:
+    """'FILE: convention unity (high confidence 0.97); offsets quest (...); units m' ("" for ground truth)."""
+    if not take.info:
+        return ""
+    return model.detection_summary(take.info, Path(take.source).name if take.source else take.name)
 
 
 def take_from_matrices(times: np.ndarray, head: np.ndarray, left: np.ndarray, right: np.ndarray, *,
@@ -164,14 +183,47 @@ def load_any_take(path: str | Path, **tracking_options: Any) -> Take:
 
 def expand_inputs(inputs: list[str]) -> list[Path]:
     """Files as given, folders expanded (sorted) to the supported files directly inside them."""
+    return scan_inputs(inputs)[0]
+
+
+_OTHER_FILES_LISTED = 10  # per folder; more files of other types are summed up in one line
+
+
+def scan_inputs(inputs: list[str]) -> tuple[list[Path], list[tuple[Path, str]]]:
+    """(files to convert, [(path, why it is skipped)]): files as given; folders expanded (sorted) to the
+    supported files directly inside them, every other entry of a folder listed with the reason it is
+    skipped (a folder, a broken or looping link, another file type)."""
     out: list[Path] = []
+    skipped: list[tuple[Path, str]] = []
     for s in inputs:
         p = Path(s)
-        if p.is_dir():
-            out += sorted(c for c in p.iterdir() if c.is_file() and c.suffix.lower() in INPUT_SUFFIXES)
-        else:
-            out.append(p)
-    return out
+        if not p.is_dir():
+            out.append(p)  # a missing or unsupported file named explicitly fails with its reason
+            continue
+        try:
+            entries = sorted(p.iterdir())
+        except OSError as ex:
+            skipped.append((p, f"cannot list the folder ({model.one_line(ex)})"))
+            continue
+        others: list[Path] = []
+        for c in entries:
+            looks = c.suffix.lower() in INPUT_SUFFIXES
+            try:
+                if c.is_file():
+                    (out if looks else others).append(c)
+                elif c.is_dir():
+                    skipped.append((c, "a folder inside an input folder (folders are not searched)"))
+                elif c.is_symlink():
+                    skipped.append((c, "a broken or looping symbolic link"))
+                else:
+                    skipped.append((c, "not a regular file"))
+            except OSError as ex:
+                skipped.append((c, f"cannot be read ({model.one_line(ex)})"))
+        for c in others[:_OTHER_FILES_LISTED]:
+            skipped.append((c, f"not an input type ({c.suffix or 'no suffix'}; inputs: {', '.join(INPUT_SUFFIXES)})"))
+        if len(others) > _OTHER_FILES_LISTED:
+            skipped.append((p / "...", f"{len(others) - _OTHER_FILES_LISTED} more files of other types in {p}"))
+    return out, skipped
 
 
 # --------------------------------------------------------------------------------------------------
@@ -186,6 +238,11 @@ def reconstructor(weights: str | Path | None = None, device: str = "auto") -> An
     deps.require_torch()
     if weights in (None, ""):
         weights = deps.bundled_weights()
+        if weights is None:
+            raise model.WeightsError(
+                "no model weights: this build of the extension ships none (the weights are CC BY-NC 4.0, which the "
+                "Blender Extensions Platform does not host); download mmd_weights.safetensors from the project's "
+                "releases and set it in Preferences > Add-ons > MMD for Blender > Weights")
     if weights is not None and not Path(weights).is_file():
         raise FileNotFoundError(2, "weights file not found", str(weights))
     dev = model.resolve_device(device)
@@ -223,19 +280,118 @@ def calibrate_take(take: Take, frame_index: int) -> Take:
 
 
 def reconstruct(take: Take, rec: Any, *, steps: int | None = None, seed: int = 0, overlap: int | None = None,
-                progress: Progress | None = None, cancel: threading.Event | None = None) -> "Motion":
-    """Run the model on a take; raises model.nn.inference.Cancelled when ``cancel`` gets set."""
+                progress: Progress | None = None, cancel: threading.Event | None = None,
+                scale: float = 1.0) -> "Motion":
+    """Run the model on a take; raises model.nn.inference.Cancelled when ``cancel`` gets set.
+
+    ``scale`` (model/cleanup/calibrate.py): the model sees the tracking shrunk by 1 / scale (an SMPL-sized
+    performer) and the result is that motion on the SMPL skeleton scaled by ``scale`` (Motion.scale), so
+    the head stays where it was tracked."""
     deps.require_torch()
     if abs(float(take.fps) - float(rec.fps)) > 1e-6:
         raise model.InputError(f"{take.name}: input is {take.fps:g} fps but the model expects {rec.fps:g} fps")
-    out = rec.run(take.sparse(), steps=steps, seed=seed, overlap=overlap, progress=progress, cancel=cancel)
-    return model.Motion(out.local_rot.detach().cpu(), out.trans.detach().cpu(), float(out.fps), source=take.name)
+    sparse = take.sparse()
+    if scale != 1.0:
+        sparse = sparse.clone()
+        sparse[:, 36:54] /= float(scale)  # positions and position velocities (body/features.py)
+    out = rec.run(sparse, steps=steps, seed=seed, overlap=overlap, progress=progress, cancel=cancel)
+    return model.Motion(out.local_rot.detach().cpu(), out.trans.detach().cpu() * float(scale), float(out.fps),
+                        source=take.name, scale=float(scale))
 
 
 def resample_result(result: "Motion", fps: float) -> "Motion":
     """The result by time at another frame rate (the scene's)."""
     rot, trans = model.resample(result.local_rot, result.trans, result.fps, fps)
-    return model.Motion(rot, trans, float(fps), source=result.source)
+    return model.Motion(rot, trans, float(fps), source=result.source, scale=float(result.scale))
+
+
+def export_amass(path: str | Path, motion: "Motion") -> Path:
+    """An AMASS npz (SMPL order, betas 0) of a result; a performer-scaled skeleton adds its scale as
+    ``mmd_scale`` (AMASS readers ignore the key; the translation is the performer's own)."""
+    path = Path(path)
+    model.write_amass(path, motion)
+    if float(getattr(motion, "scale", 1.0)) != 1.0:
+        with np.load(path) as z:
+            data = dict(z)
+        np.savez(path, **data, mmd_scale=np.array(float(motion.scale)))
+    return path
+
+
+def export_bvh(path: str | Path, motion: "Motion") -> Path:
+    """A BVH (Y-up, metres, SMPL joint names) of a result on its own (performer-scaled) skeleton."""
+    path = Path(path)
+    model.write_bvh(path, model.motion_to_bvh(motion.local_rot, motion.trans, motion.fps,
+                                              rest=motion.rest_joints().double()))
+    return path
+
+
+# --------------------------------------------------------------------------------------------------
+# Performer calibration and cleanup (model/cleanup/): what turns the raw result into the one keyed
+
+@dataclass
+class Finish:
+    """The post-processing of a run, as the panel, the operator and ``mmd_convert`` set it."""
+
+    calibrate: bool = True            # scale the skeleton to the performer (model/cleanup/calibrate.py)
+    height: float | None = None       # the performer's height in metres (None: from the head)
+    scale: float | None = None        # a skeleton scale given outright
+    feet: bool = True                 # foot contacts, locking, floor (model/cleanup/clean.py)
+    pin: bool = True                  # head and wrists exactly on the tracking
+    smooth_s: float = 0.0             # Gaussian sigma in seconds (0: off; model/cleanup/smooth.py)
+
+    @property
+    def cleans(self) -> bool:
+        return self.feet or self.pin or self.smooth_s > 0
+
+
+def calibrate_performer(take: Take, finish: Finish | None = None) -> Any:
+    """The skeleton scale and floor for a take (model.calibrate_performer); SMPL size for ground truth."""
+    finish = finish or Finish()
+    if take.kind == "ground_truth" or not finish.calibrate:
+        scale = finish.scale if finish.scale is not None else 1.0
+        return model.calibrate_performer(take.joints[:, 0, 2, 3], scale=scale)
+    return model.calibrate_performer(take.joints[:, 0, 2, 3], height=finish.height, scale=finish.scale,
+                                     tpose_frame=take.info.get("tpose_frame"))
+
+
+def postprocess(take: Take, raw: "Motion", finish: Finish | None = None, floor: float = 0.0) -> tuple["Motion", Any]:
+    """(the result to key, model.CleanupReport): smoothing, then head / hand pins and planted feet.
+
+    ``raw`` is the model's result at the take's rate (not changed: keep it as the raw result)."""
+    finish = finish or Finish()
+    motion = raw
+    if finish.smooth_s > 0:
+        motion = model.smooth_motion(motion, finish.smooth_s)
+    if not (finish.feet or finish.pin):
+        return motion, model.CleanupReport()
+    targets = take.joints if take.joints.shape[0] == motion.num_frames else None
+    opts = model.CleanupOptions(pin_head=finish.pin, pin_hands=finish.pin, feet=finish.feet, floor=floor)
+    return model.clean_motion(motion, targets, opts)
+
+
+def finish_lines(take: Take, result: "Motion", cal: Any, report: Any) -> list[str]:
+    """What calibration and cleanup did, one line each (warnings start with "warning:"), for the CLI
+    and the operator's report."""
+    lines = [f"performer {cal.how}"] + [f"warning: {take.name}: {w}" for w in cal.warnings]
+    c = getattr(report, "contacts", None)
+    if c is not None and c.size:
+        m = model.cleanup_metrics(result, c, take.joints if take.joints.shape[0] == result.num_frames else None,
+                                  floor=cal.floor)
+        lines.append(f"feet planted {100 * c[0].mean():.0f}% (left) / {100 * c[1].mean():.0f}% (right) of the frames, "
+                     f"moving {m['contact_speed_mean_cm_s']:.2f} cm/s while planted; lowest sole "
+                     f"{m['lowest_cm']:+.1f} cm, deepest below the floor {m['below_cm']:.1f} cm"
+                     + (f"; head / wrists within {m['head_cm']:.1f} / {m['wrist_cm']:.1f} cm of the tracking"
+                        if "head_cm" in m else ""))
+    return lines
+
+
+def run_take(take: Take, rec: Any, finish: Finish | None = None, **run_options: Any) -> tuple["Motion", "Motion", Any, Any]:
+    """Calibrate, reconstruct and clean up one take: (result, raw result, calibration, cleanup report)."""
+    finish = finish or Finish()
+    cal = calibrate_performer(take, finish)
+    raw = reconstruct(take, rec, scale=cal.scale, **run_options)
+    result, report = postprocess(take, raw, finish, cal.floor)
+    return result, raw, cal, report
 
 
 @dataclass
@@ -286,7 +442,8 @@ def error_line(ex: BaseException, path: str | Path | None = None) -> str:
     if not is_expected_error(ex):
         return f"internal error ({type(ex).__name__}: {model.one_line(ex)}); the traceback is in the console"
     text = model.one_line(ex)
-    if path is not None and not isinstance(ex, deps.MissingTorch):  # that one is not about the file
+    names_its_file = bool(getattr(ex, "path", None))  # e.g. the ground truth: that file is the one at fault
+    if path is not None and not isinstance(ex, deps.MissingTorch) and not names_its_file:  # (no torch: not the file)
         name = Path(path).name
         if name and name not in text:
             text = f"{name}: {text}"

@@ -22,20 +22,35 @@ VARIANT_ITEMS = [
 ]
 
 
+def user_dir(sub: str, create: bool = False) -> Path:
+    """A folder inside the extension's own user folder (bpy.utils.extension_path_user): everything the
+    add-on writes by itself (pip-installed packages, the compiled scan kernel) goes there, nowhere else."""
+    try:
+        return Path(bpy.utils.extension_path_user(ADDON_ID, path=sub, create=create))
+    except ValueError:  # registered from a development checkout, not as an extension
+        return Path(bpy.utils.user_resource("SCRIPTS", path=f"mmd_blender/{sub}", create=create))
+
+
 def owned_site_packages(create: bool = False) -> Path:
     """The folder the extension owns for pip-installed packages (created when asked to)."""
-    try:
-        return Path(bpy.utils.extension_path_user(ADDON_ID, path="site-packages", create=create))
-    except ValueError:  # registered from a development checkout, not as an extension
-        return Path(bpy.utils.user_resource("SCRIPTS", path="mmd_blender/site-packages", create=create))
+    return user_dir("site-packages", create=create)
 
 
-def _torch_path_update(self: "MMDPreferences", _context: bpy.types.Context) -> None:
+def use_user_folders() -> None:
+    """Point the model's caches at the extension's user folder (the CPU scan kernel is compiled once
+    and kept: model/nn/ops/scan_cpu.py reads MMD_KERNEL_CACHE), unless the user set the variable."""
+    import os
+
+    os.environ.setdefault("MMD_KERNEL_CACHE", str(user_dir("kernels")))
+
+
+def _torch_path_update(self: "VRMocapPreferences", _context: bpy.types.Context) -> None:
     activate_paths(self)
 
 
-def activate_paths(prefs: "MMDPreferences | None" = None) -> list[str]:
+def activate_paths(prefs: "VRMocapPreferences | None" = None) -> list[str]:
     """Put the owned site-packages and the user's extra path on sys.path; returns what was added."""
+    use_user_folders()
     added = []
     owned = owned_site_packages()
     if owned.is_dir() and deps.add_to_sys_path(owned):
@@ -48,7 +63,7 @@ def activate_paths(prefs: "MMDPreferences | None" = None) -> list[str]:
     return added
 
 
-class MMDPreferences(bpy.types.AddonPreferences):
+class VRMocapPreferences(bpy.types.AddonPreferences):
     bl_idname = ADDON_ID
 
     device: bpy.props.EnumProperty(name="Device", items=DEVICE_ITEMS, default="AUTO",
@@ -76,7 +91,10 @@ class MMDPreferences(bpy.types.AddonPreferences):
             box.label(text="PyTorch is not installed: the model cannot run", icon="ERROR")
         row = box.row()
         row.prop(self, "torch_variant")
-        row.operator("mmd.install_torch", icon="IMPORT")
+        row.operator("vrmocap.install_torch", icon="IMPORT")
+        if not getattr(bpy.app, "online_access", True):
+            box.label(text="Online access is off (Preferences > System > Network): Install PyTorch will not download",
+                      icon="INFO")
         box.label(text=f"Installs into {owned_site_packages()}")
         box.prop(self, "torch_path")
         col = layout.column()
@@ -84,7 +102,7 @@ class MMDPreferences(bpy.types.AddonPreferences):
         if "torch" in sys.modules:
             col.label(text="Available: " + ", ".join(model_api.available_devices()))
         else:
-            col.operator("mmd.check_torch", icon="VIEWZOOM")
+            col.operator("vrmocap.check_torch", icon="VIEWZOOM")
         col.prop(self, "weights")
         box = layout.box()
         box.prop(self, "smpl_models")
@@ -95,8 +113,11 @@ class MMDPreferences(bpy.types.AddonPreferences):
                 box.label(text="smplx is not installed: the bundled body is used (pip install --no-deps smplx)",
                           icon="ERROR")
             box.label(text="SMPL-family models are licensed separately: use them under their own terms", icon="INFO")
-        layout.label(text="Code: MIT. Bundled weights: CC BY-NC 4.0 (non-commercial use only). "
-                          "Bundled body mesh: CC0 (MakeHuman)", icon="INFO")
+        if deps.bundled_weights() is None:
+            layout.label(text="No weights bundled (Extensions Platform build): download mmd_weights.safetensors "
+                              "(CC BY-NC 4.0, non-commercial) from the project's releases and set Weights", icon="ERROR")
+        layout.label(text="Code: MIT (GPL-3.0-or-later in the platform build). Bundled weights, if any: CC BY-NC 4.0 "
+                          "(non-commercial use only). Bundled body mesh: CC0 (MakeHuman)", icon="INFO")
 
 
 @dataclass(frozen=True)
@@ -109,7 +130,7 @@ class Settings:
     smpl_models: str = ""
 
 
-def get_prefs(context: bpy.types.Context | None = None) -> MMDPreferences | None:
+def get_prefs(context: bpy.types.Context | None = None) -> VRMocapPreferences | None:
     context = context or bpy.context
     addon = context.preferences.addons.get(ADDON_ID)
     return addon.preferences if addon is not None else None
@@ -124,7 +145,7 @@ def settings(context: bpy.types.Context | None = None) -> Settings:
                     smpl_models=bpy.path.abspath(p.smpl_models) if p.smpl_models else "")
 
 
-CLASSES = (MMDPreferences,)
+CLASSES = (VRMocapPreferences,)
 
 
 register, unregister = bpy.utils.register_classes_factory(CLASSES)

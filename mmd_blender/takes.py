@@ -82,6 +82,8 @@ def store(coll: bpy.types.Collection, take: Take, frame_start: float) -> None:
         data["devices"] = np.ascontiguousarray(take.devices, dtype=np.float64).ravel()
     if take.offsets is not None:
         data["offsets"] = json.dumps(take.offsets)
+    if take.info:  # what the loader detected (a calibration T-pose frame is used by Run's performer scale)
+        data["info"] = json.dumps(take.info, default=str)
     coll[PROP] = data
 
 
@@ -98,8 +100,9 @@ def load(coll: bpy.types.Collection) -> Take:
     joints = np.asarray(d["joints"], dtype=np.float64).reshape(n, 3, 4, 4)
     devices = np.asarray(d["devices"], dtype=np.float64).reshape(n, 3, 4, 4) if "devices" in d else None
     offsets = json.loads(d["offsets"]) if "offsets" in d else None
+    info = json.loads(d["info"]) if "info" in d else {}
     return Take(name=str(d["name"]), source=str(d["source"]), fps=float(d["fps"]), joints=joints, devices=devices,
-                offsets=offsets, kind=str(d["kind"]))
+                offsets=offsets, kind=str(d["kind"]), info=info)
 
 
 def frame_start_of(coll: bpy.types.Collection) -> float:

@@ -4,11 +4,14 @@ Never imports bpy: the Blender extension (mmd_blender/), the CLIs and the tests 
 
 Layers, each importing only from those before it (tests/test_layers.py enforces it):
 
-    errors, paths    the one bad-input hierarchy; where bundled files live
+    errors, paths,   the one bad-input hierarchy; where bundled files live; header-first text reading
+    textfile
     geom/            rotations (torch and numpy twins), frame conventions
     body/            SMPL skeleton + FK, the one motion type, protocol features, body mesh
-    mocap/           motion files: BVH, AMASS, retargeting any BVH skeleton to SMPL, resampling
+    mocap/           motion files: BVH, AMASS, retargeting any BVH skeleton to SMPL and SMPL onto any
+                     humanoid armature, resampling
     tracking/        VR recordings: formats, conventions, units, device offsets, synthetic recordings
+    cleanup/         post-processing of a Motion: performer scale, head/hand pins, foot contacts, smoothing, keys
     corpus/          the Bandai dataset cache, splits, training windows (development only)
     nn/              config, Mamba layers + scan kernels (nn/ops), denoisers, diffusion, weights, inference
     eval/            the paper's metrics, evaluation CLI, baselines, per-joint heatmap data
@@ -44,7 +47,8 @@ _EXPORTS: dict[str, str] = {
     "offset_preset": "tracking.recording", "tracking_from_matrices": "tracking.recording",
     "write_tracking": "tracking.recording", "write_device_recording": "tracking.recording",
     "CONVENTIONS": "tracking.recording", "UNITS": "tracking.recording", "TIME_UNITS": "tracking.recording",
-    "OFFSET_PRESETS": "tracking.recording",
+    "OFFSET_PRESETS": "tracking.recording", "remove_offsets": "tracking.recording",
+    "detection_summary": "tracking.detect",
     # the network and inference
     "Reconstructor": "nn.inference", "Cancelled": "nn.inference",
     "available_devices": "nn.inference", "resolve_device": "nn.inference",
@@ -53,10 +57,25 @@ _EXPORTS: dict[str, str] = {
     # evaluation
     "evaluate_motion": "eval.evaluate", "joint_errors": "eval.evaluate", "result_json": "eval.evaluate",
     "sparse_input": "eval.evaluate", "TABLE_HEADERS": "eval.metrics",
+    # performer calibration and cleanup of a result
+    "Calibration": "cleanup.calibrate", "calibrate_performer": "cleanup.calibrate",
+    "CleanupOptions": "cleanup.clean", "CleanupReport": "cleanup.clean", "clean_motion": "cleanup.clean",
+    "cleanup_metrics": "cleanup.clean", "sole_height": "cleanup.clean", "smooth_motion": "cleanup.smooth",
+    "key_handles": "cleanup.keys",
     # armature layout and conversion
-    "RigLayout": "convert", "rig_layout": "convert", "rig_channels": "convert",
+    "RigLayout": "convert", "rig_layout": "convert", "rig_channels": "convert", "RigPose": "convert",
+    "rig_pose": "convert", "rig_heads": "convert", "reduce_rig_keys": "convert", "key_fraction": "convert",
+    "bone_names": "convert", "rig_groups": "convert", "BLENDER_NAMES": "convert", "ROOT_NAME": "convert",
     "make_quaternions_continuous": "convert", "motion_to_bvh": "convert", "resample": "convert",
     "Y_UP_TO_Z_UP": "geom.frames",
+    # retargeting onto the animator's own armature (mocap/target.py, mocap/target_map.py)
+    "TargetRig": "mocap.target", "RigMotion": "mocap.target", "retarget_to_rig": "mocap.target",
+    "rotation_channels": "mocap.target", "pose_rig": "mocap.target",
+    "continuous_quaternions": "mocap.target",
+    "Detection": "mocap.target_map", "detect_target_map": "mocap.target_map", "resolve_target_map": "mocap.target_map",
+    "check_target_map": "mocap.target_map", "read_target_map": "mocap.target_map",
+    "write_target_map": "mocap.target_map", "target_map_names": "mocap.target_map",
+    "target_map_properties": "mocap.target_map", "TARGET_REQUIRED": "mocap.target_map",
 }
 __all__ = sorted(_EXPORTS)
 

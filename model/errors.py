@@ -33,9 +33,19 @@ class InputError(ValueError):
             where += f"line {line}: "
         if field is not None:
             where += f"{field}: "
-        super().__init__(" ".join((where + str(message)).split()))
+        super().__init__(printable(where + str(message)))
         self.path = None if path is None else os.fspath(path)
         self.line, self.field = line, field
+
+
+def printable(text: str, limit: int = 2000) -> str:
+    """One line of readable text: whitespace runs -> one space, other control or unprintable characters
+    (bytes of a binary file read as text) -> ``\\xNN`` escapes; cut to ``limit`` characters."""
+    text = " ".join(str(text).split())
+    if not text.isprintable():
+        text = "".join(c if c.isprintable() else (f"\\x{ord(c):02x}" if ord(c) < 256 else f"\\u{ord(c):04x}")
+                       for c in text)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 class MotionFormatError(InputError):
@@ -81,4 +91,4 @@ def one_line(ex: BaseException) -> str:
                            (NotADirectoryError, "not a folder"), (PermissionError, "permission denied")):
             if isinstance(ex, kind):
                 return f"{what}: {ex.filename}"
-    return " ".join(str(ex).split()) or type(ex).__name__
+    return printable(str(ex)) or type(ex).__name__

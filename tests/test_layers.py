@@ -10,7 +10,7 @@ MODEL = ROOT / "model"
 ADDON = ROOT / "mmd_blender"
 
 # Lower layers first; a module may import its own layer and the ones before it.
-LAYERS = [("errors", "paths"), ("geom",), ("body",), ("mocap",), ("tracking",), ("corpus",), ("nn",), ("eval",),
+LAYERS = [("errors", "paths", "textfile"), ("geom",), ("body",), ("mocap",), ("tracking",), ("cleanup",), ("corpus",), ("nn",), ("eval",),
           ("train", "bench"), ("convert",)]
 RANK = {name: i for i, names in enumerate(LAYERS) for name in names}
 

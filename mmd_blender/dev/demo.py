@@ -23,7 +23,7 @@ def _register_addon():
 
     import mmd_blender
 
-    if not hasattr(bpy.types.Scene, "mmd"):
+    if not hasattr(bpy.types.Scene, "vr_mocap"):
         mmd_blender.register()
 
 
@@ -39,7 +39,7 @@ def build_scene(recording: Path, rec, *, fps: float = 30.0, steps: int | None = 
     scene.render.fps, scene.render.fps_base = max(1, round(fps)), max(1, round(fps)) / fps
     scene.frame_start = scene.frame_current = scene.frame_end = 1
     take = pipeline.load_tracking_take(recording, convention=convention, offsets=offsets)
-    scene.mmd.take = takes.add_take(scene, take)
+    scene.vr_mocap.take = takes.add_take(scene, take)
     result = pipeline.reconstruct(take, rec, steps=steps, seed=seed)
     obj, _action = rig.add_result(scene, result, name=take.name, proxy_mesh=True)
     joints = _joint_track(result, fps)

@@ -44,8 +44,30 @@ def _copy_tree(src: Path, dst: Path, skip_top: tuple[str, ...] = ()) -> None:
         shutil.copy2(p, dst / rel)
 
 
-def stage(dest: Path, *, with_weights: bool = True) -> Path:
-    """Lay the extension out in dest (which must not exist); returns dest."""
+# The Blender Extensions Platform hosts add-ons under GPL-3.0-or-later with CC0 assets only
+# (docs.blender.org/manual/en/latest/advanced/extensions/licenses.html): its build leaves out the CC BY-NC 4.0
+# weights and the Bandai-derived samples; the user downloads the weights and sets Preferences > Weights.
+PLATFORM_ASSETS = ("body_mesh.npz", "body_mesh.LICENSE.txt")
+PLATFORM_LICENSE = ["SPDX:GPL-3.0-or-later"]
+PLATFORM_TAGLINE = "Full-body animation from VR tracking (weights not included)"
+
+
+def platform_manifest(text: str) -> str:
+    """The manifest of the platform build: GPL-3.0-or-later (the MIT code is GPL-compatible and is
+    distributed under GPL-3.0-or-later there), a tagline without the weights' licence."""
+    out = []
+    for line in text.splitlines():
+        if line.startswith("license = "):
+            line = "license = [" + ", ".join(f'"{x}"' for x in PLATFORM_LICENSE) + "]"
+        elif line.startswith("tagline = "):
+            line = f'tagline = "{PLATFORM_TAGLINE}"'
+        out.append(line)
+    return "\n".join(out) + "\n"
+
+
+def stage(dest: Path, *, with_weights: bool = True, platform: bool = False) -> Path:
+    """Lay the extension out in dest (which must not exist); returns dest. ``platform``: the Extensions
+    Platform build (GPL-3.0-or-later manifest, CC0 assets only, no weights)."""
     model_src = ROOT / "model"
     rest_table = model_src / "data" / "smpl_rest_joints.json"
     if not rest_table.is_file():
@@ -54,11 +76,16 @@ def stage(dest: Path, *, with_weights: bool = True) -> Path:
     for p in sorted(ADDON_DIR.iterdir()):
         if p.is_file() and p.suffix == ".py":
             shutil.copy2(p, dest / p.name)
-    shutil.copy2(MANIFEST, dest / MANIFEST.name)
+    if platform:
+        (dest / MANIFEST.name).write_text(platform_manifest(MANIFEST.read_text(encoding="utf-8")), encoding="utf-8")
+    else:
+        shutil.copy2(MANIFEST, dest / MANIFEST.name)
     _copy_tree(model_src, dest / "model", skip_top=MODEL_DEV_ONLY)
     assets = ROOT / "assets"
     for pattern in ASSETS:
         if not with_weights and pattern.startswith("mmd_weights"):
+            continue
+        if platform and pattern not in PLATFORM_ASSETS:
             continue
         for src in sorted(assets.glob(pattern)):
             if src.is_file():
@@ -119,21 +146,24 @@ def build_zip(source: Path, out_dir: Path) -> Path:
     return target
 
 
-def build(out_dir: Path | None = None, *, with_weights: bool = True) -> Path:
-    """Stage and build; returns the zip path (dist/mmd_blender-VERSION.zip by default)."""
-    out_dir = Path(out_dir) if out_dir is not None else ROOT / "dist"
+def build(out_dir: Path | None = None, *, with_weights: bool = True, platform: bool = False) -> Path:
+    """Stage and build; returns the zip path (dist/mmd_blender-VERSION.zip by default; the platform
+    build is dist/platform/mmd_blender-VERSION.zip)."""
+    out_dir = Path(out_dir) if out_dir is not None else ROOT / "dist" / ("platform" if platform else "")
     with tempfile.TemporaryDirectory(prefix="mmd-ext-stage-") as tmp:
-        src = stage(Path(tmp) / "mmd_blender", with_weights=with_weights)
+        src = stage(Path(tmp) / "mmd_blender", with_weights=with_weights and not platform, platform=platform)
         return build_zip(src, out_dir)
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m mmd_blender.dev.package", description=__doc__.splitlines()[0])
-    p.add_argument("-o", "--output-dir", default=str(ROOT / "dist"))
+    p.add_argument("-o", "--output-dir", default=None, help="default: dist/ (the platform build: dist/platform/)")
     p.add_argument("--no-weights", action="store_true", help="leave the bundled weights out (small test builds)")
+    p.add_argument("--platform", action="store_true",
+                   help="the Blender Extensions Platform build: GPL-3.0-or-later, CC0 assets only, no weights")
     a = p.parse_args(argv)
     try:
-        path = build(Path(a.output_dir), with_weights=not a.no_weights)
+        path = build(Path(a.output_dir) if a.output_dir else None, with_weights=not a.no_weights, platform=a.platform)
     except (OSError, RuntimeError, subprocess.CalledProcessError) as ex:
         print(f"error: {ex}", file=sys.stderr)
         return 1

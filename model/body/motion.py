@@ -17,6 +17,8 @@ class Motion:
 
     local_rot: (N, 22, 3, 3) local joint rotations (joint 0 = root orientation in the world).
     trans: (N, 3) root translation with SMPL semantics (pelvis = rest[0] + trans).
+    scale: a performer's skeleton is the SMPL one scaled uniformly about the SMPL origin (rest joints =
+    scale * rest; model/cleanup/calibrate.py); 1 is the SMPL body itself (the protocol).
     """
 
     local_rot: Tensor
@@ -27,6 +29,7 @@ class Motion:
     source: str = ""                        # file path or take name: what the motion is of
     meta: dict = field(default_factory=dict)
     joints: Tensor | None = None            # (N, 22, 3) global joint positions, when already computed
+    scale: float = 1.0                      # uniform skeleton scale: the rest joints are scale * the gender's
 
 
     def __post_init__(self) -> None:
@@ -37,6 +40,8 @@ class Motion:
             raise InputError(f"{self.source or 'motion'}: trans must be ({n}, 3), got {tuple(self.trans.shape)}")
         if self.fps <= 0:
             raise InputError(f"{self.source or 'motion'}: fps must be positive, got {self.fps}")
+        if not 0.2 <= float(self.scale) <= 5.0:
+            raise InputError(f"{self.source or 'motion'}: skeleton scale must be within 0.2-5, got {self.scale}")
 
     @property
     def num_frames(self) -> int:
@@ -50,8 +55,13 @@ class Motion:
         """(N, 22, 3) global joint positions: the stored ones, else by forward kinematics."""
         return self.joints if self.joints is not None else self.global_joints()[0]
 
+    def rest_joints(self, dtype: torch.dtype | None = None) -> Tensor:
+        """(22, 3) the skeleton this motion is for: the gender's SMPL rest joints times ``scale``."""
+        gender = self.gender if self.gender in skeleton.GENDERS else "male"
+        return skeleton.rest_joints(gender, dtype=dtype or self.local_rot.dtype) * float(self.scale)
+
     def global_joints(self, rest: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """(N, 22, 3) positions and (N, 22, 3, 3) global rotations by forward kinematics."""
         if rest is None:
-            rest = skeleton.rest_joints(self.gender if self.gender in skeleton.GENDERS else "male")
+            rest = self.rest_joints()
         return skeleton.forward_kinematics(self.local_rot, self.trans, rest)

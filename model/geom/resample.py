@@ -7,7 +7,10 @@ what ``model.convert.resample`` and the add-on use) and ``model.tracking.recordi
 - ``output_times``: the grid, t = k / fps (k an integer) inside [t_first, t_last];
 - ``sample_tracks``: tracks given at increasing times, evaluated at any query times (each query is
   interpolated between the two samples around it; queries outside the span hold the end sample);
-- ``resample_tracks``: both, after checking the input.
+- ``resample_tracks``: both, after checking the input;
+- the bounds every reader checks before it allocates anything by time: ``MIN_RATE_HZ`` .. ``MAX_RATE_HZ``
+  for a file's sample rate, ``MAX_DURATION_S`` (10 h) for its span, and ``MAX_FRAMES`` for any output
+  (``check_rate``, ``check_duration``; ``output_times`` refuses a grid longer than ``MAX_FRAMES``).
 """
 from __future__ import annotations
 
@@ -15,19 +18,57 @@ import math
 
 import numpy as np
 
+from ..errors import InputError, OptionError
 from .rotations_np import quat_slerp
 
-__all__ = ["TIME_TOL", "output_times", "sample_tracks", "resample_tracks"]
+__all__ = ["TIME_TOL", "MIN_RATE_HZ", "MAX_RATE_HZ", "MAX_DURATION_S", "MAX_FRAMES", "check_rate",
+           "check_duration", "output_times", "sample_tracks", "resample_tracks"]
 
 TIME_TOL = 1e-9  # seconds: an output time this close outside the input span still counts as inside
+
+# Plausible recordings: a sample rate from 1 Hz (a slow logger) to 1 kHz (optical mocap), at most 10 hours.
+MIN_RATE_HZ = 1.0
+MAX_RATE_HZ = 1000.0
+MAX_DURATION_S = 10 * 3600.0
+MAX_FRAMES = int(MAX_DURATION_S * 240) + 1  # any output grid: 10 h at up to 240 fps
+
+
+def check_rate(rate_hz: float, what: str, *, error: type[InputError] = InputError, **where) -> float:
+    """``rate_hz`` as a float if it is a plausible sample rate, else ``error`` (``where``: path/line/field)."""
+    try:
+        r = float(rate_hz)
+    except (TypeError, ValueError, OverflowError):
+        raise error(f"{what} is not a number ({rate_hz!r})", **where) from None
+    if not (math.isfinite(r) and MIN_RATE_HZ <= r <= MAX_RATE_HZ):
+        raise error(f"{what} is {r:.6g} frames per second; a recording has {MIN_RATE_HZ:g} to {MAX_RATE_HZ:g} "
+                    f"(a frame time of {1 / MAX_RATE_HZ:g} to {1 / MIN_RATE_HZ:g} s)", **where)
+    return r
+
+
+def check_duration(seconds: float, what: str, *, error: type[InputError] = InputError, hint: str = "",
+                   **where) -> float:
+    """``seconds`` if it is a plausible recording length (finite, at most ``MAX_DURATION_S``), else ``error``."""
+    s = float(seconds)
+    if not (math.isfinite(s) and 0 <= s <= MAX_DURATION_S):
+        raise error(f"{what} is {s:.6g} s, more than the {MAX_DURATION_S / 3600:g} h a recording may last"
+                    + (f"; {hint}" if hint else ""), **where)
+    return s
 
 
 def output_times(t_first: float, t_last: float, fps: float, *, tol: float = TIME_TOL) -> np.ndarray:
     """All k / fps (float64) with t_first - tol <= k / fps <= t_last + tol (k integer)."""
-    if not fps > 0:
+    if not (fps > 0 and math.isfinite(fps)):
         raise ValueError(f"fps must be positive, got {fps}")
     if t_last < t_first:
         raise ValueError(f"time span is empty ({t_first} .. {t_last})")
+    if not (math.isfinite(t_first) and math.isfinite(t_last)):
+        raise ValueError(f"time span is not finite ({t_first} .. {t_last})")
+    span = (t_last - t_first) * fps
+    if not span <= MAX_FRAMES:
+        raise OptionError(f"{t_last - t_first:.6g} s at {fps:g} fps would be {span:,.0f} frames, more than "
+                          f"the {MAX_FRAMES:,} an output may have ({MAX_DURATION_S / 3600:g} h at 240 fps)")
+    if max(abs(t_first), abs(t_last)) * fps > 2.0 ** 52:
+        raise ValueError(f"times too large for a frame grid ({t_first} .. {t_last} s)")
     k0 = math.ceil(t_first * fps - tol * fps)
     k1 = math.floor(t_last * fps + tol * fps)
     return np.arange(k0, k1 + 1, dtype=np.float64) / fps

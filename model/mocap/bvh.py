@@ -17,10 +17,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
 from ..errors import BVHError
+from ..geom.resample import check_duration, check_rate
+from ..textfile import open_text, text_lines
 from ..geom.rotations_np import euler_to_matrix, matrix_to_euler  # re-exported: model.bvh.euler_to_matrix etc.
 
 _AXES = "XYZ"
@@ -84,44 +87,67 @@ class BVH:
 
 # ----------------------------------------------------------------------------------------------
 # reading
+#
+# Streaming and header first: the HIERARCHY is tokenised lazily (a file that does not start with it is
+# refused after its first line), the hierarchy is parsed without recursion (any depth), and the MOTION
+# rows go straight into one float64 array sized by the announced frame count, capped by what the file's
+# size can hold (so a lying 'Frames:' cannot allocate more than the file could fill).
+
+MAX_JOINTS = 10_000
+MAX_VALUE = 1e7  # |OFFSET| / |channel value|: degrees or file units; beyond this a file is garbage
+
 
 class _Tokens:
-    """Whitespace tokens of the HIERARCHY section with their 1-based line numbers."""
+    """Whitespace tokens of the HIERARCHY section with their 1-based line numbers, read on demand."""
 
-    def __init__(self, lines: list[str], source: str) -> None:
-        self.toks: list[tuple[str, int]] = []
-        self.line_of_motion = None
-        for ln, line in enumerate(lines, 1):
+    def __init__(self, lines: Iterator[tuple[int, str]], source: str) -> None:
+        self.lines = lines
+        self.source = source
+        self.buf: list[tuple[str, int]] = []
+        self.pos = 0
+        self.line_of_motion: int | None = None
+        self.motion_rest: list[str] = []
+        self.last_line = 0
+        self.done = False
+
+    def _fill(self) -> bool:
+        while not self.done and self.pos >= len(self.buf):
+            nxt = next(self.lines, None)
+            if nxt is None:
+                self.done = True
+                break
+            ln, line = nxt
+            self.last_line = ln
             parts = line.split()
             if parts and parts[0].upper() == "MOTION":
                 self.line_of_motion = ln
+                self.motion_rest = parts[1:]
+                self.done = True
                 break
-            self.toks.extend((p, ln) for p in parts)
-        self.pos = 0
-        self.source = source
-        self.last_line = len(lines)
+            self.buf, self.pos = [(p, ln) for p in parts], 0
+        return self.pos < len(self.buf)
 
     def error(self, msg: str, line: int | None = None) -> BVHError:
         if line is None:
-            line = self.toks[min(self.pos, len(self.toks) - 1)][1] if self.toks else 1
-        return BVHError(f"{self.source}: line {line}: {msg}")
+            line = self.buf[min(self.pos, len(self.buf) - 1)][1] if self.buf else max(1, self.last_line)
+        return BVHError(msg, path=self.source, line=line)
 
     def next(self, what: str) -> tuple[str, int]:
-        if self.pos >= len(self.toks):
-            end = self.line_of_motion or self.last_line
-            raise BVHError(f"{self.source}: line {end}: unexpected end of hierarchy while reading {what} "
-                           "(truncated or unbalanced braces?)")
-        tok = self.toks[self.pos]
+        if not self._fill():
+            end = self.line_of_motion or max(1, self.last_line)
+            raise BVHError(f"unexpected end of hierarchy while reading {what} (truncated or unbalanced braces?)",
+                           path=self.source, line=end)
+        tok = self.buf[self.pos]
         self.pos += 1
         return tok
 
     def peek(self) -> str | None:
-        return self.toks[self.pos][0] if self.pos < len(self.toks) else None
+        return self.buf[self.pos][0] if self._fill() else None
 
     def expect(self, word: str) -> int:
         tok, ln = self.next(word)
         if tok.upper() != word.upper():
-            raise self.error(f"expected {word!r}, got {tok!r}", ln)
+            raise self.error(f"expected {word!r}, got {_short(tok)}", ln)
         return ln
 
     def number(self, what: str) -> float:
@@ -129,70 +155,88 @@ class _Tokens:
         try:
             v = float(tok)
         except ValueError:
-            raise self.error(f"expected a number for {what}, got {tok!r}", ln) from None
+            raise self.error(f"expected a number for {what}, got {_short(tok)}", ln) from None
         if not math.isfinite(v):
             raise self.error(f"{what} is not finite ({tok})", ln)
+        if abs(v) > MAX_VALUE:
+            raise self.error(f"{what} is {tok}, out of range (|value| <= {MAX_VALUE:g})", ln)
         return v
 
     def name_rest_of_line(self, what: str) -> str:
         tok, ln = self.next(what)
-        parts = [tok]
-        while self.pos < len(self.toks) and self.toks[self.pos][1] == ln and self.toks[self.pos][0] != "{":
-            parts.append(self.toks[self.pos][0])
-            self.pos += 1
         if tok == "{":
             raise self.error(f"missing name for {what}", ln)
+        parts = [tok]
+        while self.pos < len(self.buf) and self.buf[self.pos][0] != "{":  # the rest of this line
+            parts.append(self.buf[self.pos][0])
+            self.pos += 1
         return " ".join(parts)
 
 
-def _parse_joint(t: _Tokens, name: str, parent: int, out: dict) -> None:
+def _short(tok: str, n: int = 40) -> str:
+    s = repr(tok)
+    return s if len(s) <= n else s[: n - 3] + "..."
+
+
+def _open_joint(t: _Tokens, name: str, parent: int, out: dict) -> tuple[int, str, int]:
+    if len(out["names"]) >= MAX_JOINTS:
+        raise t.error(f"more than {MAX_JOINTS} joints")
     idx = len(out["names"])
     out["names"].append(name)
     out["parents"].append(parent)
     out["offsets"].append(None)
     out["channels"].append(())
-    open_line = t.expect("{")
-    while True:
-        tok, ln = t.next(f"the body of joint {name!r} (opened at line {open_line})")
-        key = tok.upper()
-        if key == "OFFSET":
-            if out["offsets"][idx] is not None:
-                raise t.error(f"joint {name!r} has two OFFSETs", ln)
-            out["offsets"][idx] = [t.number(f"OFFSET of {name!r}") for _ in range(3)]
-        elif key == "CHANNELS":
-            ntok, nln = t.next(f"CHANNELS count of {name!r}")
-            try:
-                n = int(ntok)
-            except ValueError:
-                raise t.error(f"CHANNELS count of {name!r} must be an integer, got {ntok!r}", nln) from None
-            if not 0 <= n <= 6:
-                raise t.error(f"joint {name!r} has {n} channels; 0 to 6 are allowed", nln)
-            chans = []
-            for _ in range(n):
-                c, cln = t.next(f"channel names of {name!r}")
-                if c.lower() not in _CHANNEL_NAMES:
-                    raise t.error(f"unknown channel {c!r} in joint {name!r}", cln)
-                chans.append(c)
-            kinds = [_CHANNEL_NAMES[c.lower()] for c in chans]
-            if len(set(kinds)) != len(kinds):
-                raise t.error(f"joint {name!r} repeats a channel: {' '.join(chans)}", nln)
-            out["channels"][idx] = tuple(_canonical_channel(c) for c in chans)
-        elif key == "JOINT":
-            child = t.name_rest_of_line("a JOINT name")
-            _parse_joint(t, child, idx, out)
-        elif key == "END":
-            t.expect("Site")
-            t.expect("{")
-            t.expect("OFFSET")
-            site = [t.number(f"End Site OFFSET of {name!r}") for _ in range(3)]
-            t.expect("}")
-            out["end_sites"][idx] = np.array(site, dtype=np.float64)
-        elif key == "}":
-            break
-        else:
-            raise t.error(f"unexpected {tok!r} in joint {name!r}", ln)
-    if out["offsets"][idx] is None:
-        raise t.error(f"joint {name!r} has no OFFSET", open_line)
+    return idx, name, t.expect("{")
+
+
+def _parse_hierarchy(t: _Tokens, out: dict) -> None:
+    """ROOT ... { OFFSET CHANNELS JOINT ... End Site ... } blocks, iteratively (no depth limit)."""
+    while t.peek() is not None:
+        tok, ln = t.next("ROOT")
+        if tok.upper() != "ROOT":
+            raise t.error(f"expected ROOT, got {_short(tok)}", ln)
+        stack = [_open_joint(t, t.name_rest_of_line("the ROOT name"), -1, out)]
+        while stack:
+            idx, name, open_line = stack[-1]
+            tok, ln = t.next(f"the body of joint {name!r} (opened at line {open_line})")
+            key = tok.upper()
+            if key == "OFFSET":
+                if out["offsets"][idx] is not None:
+                    raise t.error(f"joint {name!r} has two OFFSETs", ln)
+                out["offsets"][idx] = [t.number(f"OFFSET of {name!r}") for _ in range(3)]
+            elif key == "CHANNELS":
+                ntok, nln = t.next(f"CHANNELS count of {name!r}")
+                try:
+                    n = int(ntok)
+                except ValueError:
+                    raise t.error(f"CHANNELS count of {name!r} must be an integer, got {_short(ntok)}", nln) from None
+                if not 0 <= n <= 6:
+                    raise t.error(f"joint {name!r} has {n} channels; 0 to 6 are allowed", nln)
+                chans = []
+                for _ in range(n):
+                    c, cln = t.next(f"channel names of {name!r}")
+                    if c.lower() not in _CHANNEL_NAMES:
+                        raise t.error(f"unknown channel {_short(c)} in joint {name!r}", cln)
+                    chans.append(c)
+                kinds = [_CHANNEL_NAMES[c.lower()] for c in chans]
+                if len(set(kinds)) != len(kinds):
+                    raise t.error(f"joint {name!r} repeats a channel: {' '.join(chans)}", nln)
+                out["channels"][idx] = tuple(_canonical_channel(c) for c in chans)
+            elif key == "JOINT":
+                stack.append(_open_joint(t, t.name_rest_of_line("a JOINT name"), idx, out))
+            elif key == "END":
+                t.expect("Site")
+                t.expect("{")
+                t.expect("OFFSET")
+                site = [t.number(f"End Site OFFSET of {name!r}") for _ in range(3)]
+                t.expect("}")
+                out["end_sites"][idx] = np.array(site, dtype=np.float64)
+            elif key == "}":
+                if out["offsets"][idx] is None:
+                    raise t.error(f"joint {name!r} has no OFFSET", open_line)
+                stack.pop()
+            else:
+                raise t.error(f"unexpected {_short(tok)} in joint {name!r}", ln)
 
 
 def _canonical_channel(c: str) -> str:
@@ -202,73 +246,86 @@ def _canonical_channel(c: str) -> str:
 
 def parse_bvh(text: str, source: str = "<string>") -> BVH:
     """Parse BVH text. Raises BVHError with the line number for malformed or truncated input."""
-    lines = text.splitlines()
+    return _parse_lines(text_lines(text), source, size_hint=len(text))
+
+
+def _parse_lines(lines: Iterator[tuple[int, str]], source: str, size_hint: int) -> BVH:
     t = _Tokens(lines, source)
-    if not t.toks or t.toks[0][0].upper() != "HIERARCHY":
-        raise BVHError(f"{source}: line 1: file does not start with HIERARCHY")
-    t.pos = 1
+    first = t.peek()
+    if first is None or first.upper() != "HIERARCHY":
+        raise BVHError("file does not start with HIERARCHY", path=source, line=1)
+    t.next("HIERARCHY")
     out: dict = {"names": [], "parents": [], "offsets": [], "channels": [], "end_sites": {}}
-    while t.peek() is not None:
-        tok, ln = t.next("ROOT")
-        if tok.upper() != "ROOT":
-            raise t.error(f"expected ROOT, got {tok!r}", ln)
-        name = t.name_rest_of_line("the ROOT name")
-        _parse_joint(t, name, -1, out)
+    _parse_hierarchy(t, out)
     if not out["names"]:
-        raise BVHError(f"{source}: line {t.last_line}: no ROOT joint in HIERARCHY")
+        raise BVHError("no ROOT joint in HIERARCHY", path=source, line=max(1, t.last_line))
     if len(set(out["names"])) != len(out["names"]):
-        dup = sorted({n for n in out["names"] if out["names"].count(n) > 1})
-        raise BVHError(f"{source}: duplicate joint names: {', '.join(dup)}")
+        seen, dup = set(), []
+        for n in out["names"]:
+            if n in seen and n not in dup:
+                dup.append(n)
+            seen.add(n)
+        raise BVHError(f"duplicate joint names: {', '.join(sorted(dup)[:10])}", path=source)
     if t.line_of_motion is None:
-        raise BVHError(f"{source}: line {t.last_line}: no MOTION section (file truncated?)")
+        raise BVHError("no MOTION section (file truncated?)", path=source, line=max(1, t.last_line))
 
     # MOTION header
-    ln = t.line_of_motion  # 1-based line of "MOTION"
-    body = [(i + 1, lines[i]) for i in range(ln, len(lines)) if lines[i].strip()]
-    motion_rest = lines[ln - 1].split()[1:]
-    if motion_rest:
-        raise BVHError(f"{source}: line {ln}: unexpected text after MOTION")
-    frames = _header_value(body, 0, "Frames", source, ln)
-    ftime = _header_value(body, 1, "Frame Time", source, ln)
+    ln = t.line_of_motion
+    if t.motion_rest:
+        raise BVHError("unexpected text after MOTION", path=source, line=ln)
+    body = ((n, s) for n, s in lines if s.strip())
+    frames = _header_value(body, "Frames", source, ln)
+    ftime = _header_value(body, "Frame Time", source, frames[0])
     try:
         n_frames = int(frames[1])
     except ValueError:
-        raise BVHError(f"{source}: line {frames[0]}: Frames must be an integer, got {frames[1]!r}") from None
+        raise BVHError(f"Frames must be an integer, got {_short(frames[1])}", path=source, line=frames[0]) from None
     try:
         frame_time = float(ftime[1])
     except ValueError:
-        raise BVHError(f"{source}: line {ftime[0]}: Frame Time must be a number, got {ftime[1]!r}") from None
+        raise BVHError(f"Frame Time must be a number, got {_short(ftime[1])}", path=source, line=ftime[0]) from None
     if n_frames < 0:
-        raise BVHError(f"{source}: line {frames[0]}: negative frame count {n_frames}")
+        raise BVHError(f"negative frame count {n_frames}", path=source, line=frames[0])
     if not (math.isfinite(frame_time) and frame_time > 0):
-        raise BVHError(f"{source}: line {ftime[0]}: Frame Time must be positive, got {ftime[1]}")
+        raise BVHError(f"Frame Time must be positive, got {ftime[1]}", path=source, line=ftime[0])
+    check_rate(1.0 / frame_time, f"Frame Time {ftime[1]} s", error=BVHError, path=source, line=ftime[0])
+    check_duration(max(n_frames - 1, 0) * frame_time, f"Frames {n_frames} x Frame Time {ftime[1]} s",
+                   error=BVHError, path=source, line=frames[0])
 
     n_chan = sum(len(c) for c in out["channels"])
-    rows = body[2:]
-    if len(rows) < n_frames:
-        last = rows[-1][0] if rows else ftime[0]
-        raise BVHError(f"{source}: line {last}: file ends after {len(rows)} of the {n_frames} frames "
-                       f"announced by 'Frames:' (truncated?)")
-    if len(rows) > n_frames:
-        raise BVHError(f"{source}: line {rows[n_frames][0]}: more frame lines than the {n_frames} "
-                       "announced by 'Frames:'")
-    split = [r[1].split() for r in rows]
-    for (lno, _), vals in zip(rows, split):
+    cap = min(n_frames, size_hint // max(2 * n_chan, 1) + 1)  # each value takes at least 2 characters
+    data = np.empty((cap, n_chan), dtype=np.float64)
+    row_lines = np.empty(cap, dtype=np.int64)
+    r, last = 0, ftime[0]
+    for lno, line in body:
+        vals = line.split()
+        if r >= n_frames:
+            raise BVHError(f"more frame lines than the {n_frames} announced by 'Frames:'", path=source, line=lno)
         if len(vals) != n_chan:
-            raise BVHError(f"{source}: line {lno}: expected {n_chan} channel values, got {len(vals)}")
-    try:
-        data = np.array(split, dtype=np.float64).reshape(n_frames, n_chan)
-    except ValueError:
-        for (lno, _), vals in zip(rows, split):
-            for v in vals:
-                try:
-                    float(v)
-                except ValueError:
-                    raise BVHError(f"{source}: line {lno}: {v!r} is not a number") from None
-        raise
-    if not np.isfinite(data).all():
-        bad = int(np.argwhere(~np.isfinite(data))[0, 0])
-        raise BVHError(f"{source}: line {rows[bad][0]}: non-finite channel value (nan/inf)")
+            raise BVHError(f"expected {n_chan} channel values, got {len(vals)}", path=source, line=lno)
+        try:
+            row = [float(v) for v in vals]
+        except ValueError:
+            bad = next(v for v in vals if not _is_float(v))
+            raise BVHError(f"{_short(bad)} is not a number", path=source, line=lno) from None
+        if r >= cap:  # more rows than the size hint allowed for (a text parsed from memory): grow
+            grow = max(cap, 1024)
+            data = np.concatenate([data, np.empty((grow, n_chan))])
+            row_lines = np.concatenate([row_lines, np.empty(grow, dtype=np.int64)])
+            cap = data.shape[0]
+        data[r] = row
+        row_lines[r] = last = lno
+        r += 1
+    if r < n_frames:
+        raise BVHError(f"file ends after {r} of the {n_frames} frames announced by 'Frames:' (truncated?)",
+                       path=source, line=last)
+    data = data[:r]
+    bad_rows = ~(np.abs(data) <= MAX_VALUE).all(axis=1)  # NaN compares False
+    if bad_rows.any():
+        i = int(np.argmax(bad_rows))
+        what = ("non-finite channel value (nan/inf)" if not np.isfinite(data[i]).all()
+                else f"channel value out of range (|value| <= {MAX_VALUE:g})")
+        raise BVHError(what, path=source, line=int(row_lines[i]))
 
     offsets = np.array(out["offsets"], dtype=np.float64)
     local_rot, local_trans = channels_to_local(data, out["channels"], offsets)
@@ -277,13 +334,22 @@ def parse_bvh(text: str, source: str = "<string>") -> BVH:
                end_sites=out["end_sites"], source=source)
 
 
-def _header_value(body: list[tuple[int, str]], i: int, key: str, source: str, motion_line: int) -> tuple[int, str]:
-    if len(body) <= i:
-        raise BVHError(f"{source}: line {body[-1][0] if body else motion_line}: missing '{key}:' line after MOTION")
-    lno, line = body[i]
+def _is_float(v: str) -> bool:
+    try:
+        float(v)
+        return True
+    except ValueError:
+        return False
+
+
+def _header_value(body: Iterator[tuple[int, str]], key: str, source: str, prev_line: int) -> tuple[int, str]:
+    nxt = next(body, None)
+    if nxt is None:
+        raise BVHError(f"missing '{key}:' line after MOTION", path=source, line=prev_line)
+    lno, line = nxt
     head, sep, value = line.partition(":")
     if not sep or " ".join(head.split()).lower() != key.lower() or not value.strip():
-        raise BVHError(f"{source}: line {lno}: expected '{key}: <value>', got {line.strip()!r}")
+        raise BVHError(f"expected '{key}: <value>', got {_short(line.strip(), 60)}", path=source, line=lno)
     return lno, value.strip()
 
 
@@ -316,13 +382,10 @@ def channels_to_local(data: np.ndarray, channels: list[tuple[str, ...]], offsets
 
 
 def read_bvh(path: str | Path) -> BVH:
-    """Read a BVH file (see `parse_bvh`)."""
+    """Read a BVH file (see `parse_bvh`), streaming: junk is refused after its first line."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError:
-        text = path.read_text(encoding="latin-1")
-    return parse_bvh(text, source=str(path))
+    with open_text(path, BVHError, "a BVH file") as f:
+        return _parse_lines(f.lines(), str(path), size_hint=f.size)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -333,17 +396,23 @@ def rotation_order(channels: tuple[str, ...]) -> str:
     return "".join(c[0].upper() for c in channels if c.lower().endswith("rotation"))
 
 
+def _children_table(parents: list[int]) -> list[list[int]]:
+    kids: list[list[int]] = [[] for _ in parents]
+    for i, p in enumerate(parents):
+        if p >= 0:
+            kids[p].append(i)
+    return kids
+
+
 def file_order(bvh: BVH) -> list[int]:
     """Joint indices in the depth-first order a BVH hierarchy lists them (= parse order)."""
+    kids = _children_table(bvh.parents)
     out: list[int] = []
-
-    def visit(j: int) -> None:
+    stack = [i for i, p in enumerate(bvh.parents) if p < 0][::-1]
+    while stack:  # iterative: a hierarchy may be deeper than Python's recursion limit
+        j = stack.pop()
         out.append(j)
-        for c in bvh.children(j):
-            visit(c)
-
-    for r in [i for i, p in enumerate(bvh.parents) if p < 0]:
-        visit(r)
+        stack.extend(reversed(kids[j]))
     return out
 
 
@@ -385,21 +454,25 @@ def format_bvh(bvh: BVH, precision: int = 6) -> str:
     def vec(v) -> str:
         return " ".join(fmt.format(float(x)) for x in v)
 
-    def joint(ji: int, depth: int) -> None:
+    kids = _children_table(bvh.parents)
+    # iterative depth-first walk: ("open", joint, depth) writes the joint's head, ("close", ...) its tail
+    stack = [("open", r, 0) for r in [i for i, p in enumerate(bvh.parents) if p < 0][::-1]]
+    while stack:
+        what, ji, depth = stack.pop()
         ind = "\t" * depth
+        if what == "close":
+            if ji in bvh.end_sites:
+                out.extend([f"{ind}\tEnd Site", f"{ind}\t{{", f"{ind}\t\tOFFSET {vec(bvh.end_sites[ji])}",
+                            f"{ind}\t}}"])
+            out.append(f"{ind}}}")
+            continue
         kind = "ROOT" if bvh.parents[ji] < 0 else "JOINT"
         out.append(f"{ind}{kind} {bvh.names[ji]}")
         out.append(f"{ind}{{")
         out.append(f"{ind}\tOFFSET {vec(bvh.offsets[ji])}")
         out.append(f"{ind}\tCHANNELS {len(bvh.channels[ji])}" + "".join(f" {c}" for c in bvh.channels[ji]))
-        for c in bvh.children(ji):
-            joint(c, depth + 1)
-        if ji in bvh.end_sites:
-            out.extend([f"{ind}\tEnd Site", f"{ind}\t{{", f"{ind}\t\tOFFSET {vec(bvh.end_sites[ji])}", f"{ind}\t}}"])
-        out.append(f"{ind}}}")
-
-    for r in [i for i, p in enumerate(bvh.parents) if p < 0]:
-        joint(r, 0)
+        stack.append(("close", ji, depth))
+        stack.extend(("open", c, depth + 1) for c in reversed(kids[ji]))
     out += ["MOTION", f"Frames: {bvh.num_frames}", f"Frame Time: {float(bvh.frame_time)!r}"]  # exact: the rate reads back unchanged
     values = local_to_channels(bvh, file_order(bvh))
     row_fmt = " ".join([fmt] * values.shape[1])

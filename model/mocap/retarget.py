@@ -126,32 +126,61 @@ def available_joint_maps() -> list[str]:
     return sorted(p.stem for p in MAPS_DIR.glob("*.json"))
 
 
+MAX_MAP_BYTES = 1 << 20  # a joint map is a few hundred bytes; anything this big is not one
+
+
+def _check_map(data, where: str) -> dict[str, str]:
+    if not isinstance(data, dict):
+        raise JointMapError(f"{where}: a joint map must be a JSON object {{smpl_joint_name: source_joint_name}}, "
+                            f"got {type(data).__name__}")
+    bad = [k for k, v in data.items() if not (isinstance(k, str) and isinstance(v, str) and v.strip())]
+    if bad:
+        k = bad[0]
+        raise JointMapError(f"{where}: a joint map must be a JSON object {{smpl_joint_name: source_joint_name}}; "
+                            f"entry {str(k)[:40]!r} maps to {str(data[k])[:40]!r}, not a joint name")
+    return data
+
+
 def _read_map_json(path: Path) -> dict[str, str]:
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as e:
+        if path.stat().st_size > MAX_MAP_BYTES:
+            raise JointMapError(f"{path}: {path.stat().st_size:,} bytes is too large for a joint map")
+        data = json.loads(path.read_bytes().decode("utf-8-sig"))
+    except JointMapError:
+        raise
+    except UnicodeDecodeError as e:
+        raise JointMapError(f"{path}: cannot read joint map: not UTF-8 text (byte {e.start})") from None
+    except RecursionError:
+        raise JointMapError(f"{path}: cannot read joint map: JSON nested too deeply") from None
+    except json.JSONDecodeError as e:
+        raise JointMapError(f"{path}: line {e.lineno}: cannot read joint map: invalid JSON ({e.msg})") from None
+    except (OSError, ValueError) as e:
         raise JointMapError(f"{path}: cannot read joint map ({e})") from None
-    if not isinstance(data, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in data.items()):
-        raise JointMapError(f"{path}: a joint map must be a JSON object {{smpl_joint_name: source_joint_name}}")
-    return data
+    return _check_map(data, str(path))
 
 
 def load_joint_map(spec: str | Path | dict) -> tuple[str, dict[str, str]]:
     """A built-in map name, a JSON file path or a dict -> (label, {smpl_name: source_name})."""
     if isinstance(spec, dict):
-        label, data = "user", dict(spec)
+        label, data = "user", dict(_check_map(spec, "joint map"))
+    elif not isinstance(spec, (str, Path)):
+        raise JointMapError(f"joint map must be a name, a JSON file or a dict, got {type(spec).__name__}")
     else:
         p = Path(spec)
-        if p.suffix.lower() == ".json" or p.exists():
+        try:
+            exists, builtin = p.exists(), (MAPS_DIR / f"{spec}.json").is_file()
+        except (OSError, ValueError):  # a name the OS cannot even look up (NUL byte, too long)
+            exists = builtin = False
+        if p.suffix.lower() == ".json" or exists:
             label, data = str(p), _read_map_json(p)
-        elif (MAPS_DIR / f"{spec}.json").is_file():
+        elif builtin:
             label, data = str(spec), _read_map_json(MAPS_DIR / f"{spec}.json")
         else:
             raise JointMapError(f"joint map {spec!r}: not a file and not a built-in map "
                                 f"({', '.join(available_joint_maps())})")
     bad = sorted(k for k in data if k not in J)
     if bad:
-        raise JointMapError(f"{label}: unknown SMPL joint name(s) {', '.join(bad)} "
+        raise JointMapError(f"{label}: unknown SMPL joint name(s) {', '.join(bad[:10])} "
                             f"(valid: {', '.join(SMPL)})")
     return label, data
 

@@ -14,7 +14,7 @@ from typing import Callable
 
 import torch
 
-from ..errors import InputError, OptionError
+from ..errors import InputError, OptionError, WeightsError
 from ..body import features
 from ..body.motion import Motion
 from ..body import skeleton
@@ -60,6 +60,7 @@ class Reconstructor:
                  checkpoint: Checkpoint | None = None):
         self.device = resolve_device(device)
         ckpt = checkpoint if checkpoint is not None else load_weights(weights or DEFAULT_WEIGHTS, self.device)
+        self.weights_source = str(weights or DEFAULT_WEIGHTS) if checkpoint is None else "checkpoint"
         self.model = ckpt.model.to(self.device).eval()
         self.cfg: ModelConfig = ckpt.config
         self.mean, self.std = ckpt.mean.to(self.device), ckpt.std.to(self.device)
@@ -142,7 +143,18 @@ class Reconstructor:
             if progress:
                 progress(done, len(starts))
         pose6d = (acc / wsum[:, None])[pad:]
-        return self._finish(pose6d, sparse[pad:])
+        out = self._finish(pose6d, sparse[pad:])
+        self._check_output(out)
+        return out
+
+    def _check_output(self, out: Motion) -> None:
+        """The model's output is checked before anyone writes it: NaN/inf means broken weights (load_weights
+        refuses non-finite tensors, so this is weights that overflow), never an animation to ship."""
+        bad = ~(torch.isfinite(out.local_rot).flatten(1).all(1) & torch.isfinite(out.trans).all(1))
+        if bool(bad.any()):
+            first = int(bad.nonzero()[0, 0])
+            raise WeightsError(f"the model's output holds NaN/inf in {int(bad.sum())} of {bad.numel()} frames "
+                               f"(first: frame {first}); these weights do not work", path=self.weights_source)
 
     @staticmethod
     def _blend_weights(T: int, overlap: int) -> Tensor:

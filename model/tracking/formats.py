@@ -16,23 +16,30 @@ and the file line of each sample (for error messages). Supported:
 - BVH whose joints are the tracked devices (``bvh_devices`` / ``devices_bvh``, written by model/mocap/bvh.py).
 
 Every problem with a file raises ``TrackingFormatError`` with one line naming file, line and field.
+Reading is header-first and streaming (``model/textfile.py``): binary junk is refused after 8 KB, a
+header without tracking columns after its first line, and rows go straight into float64 arrays (about
+the file's size in memory). A short or open-quoted last CSV row, or an invalid last JSON line (a logger
+killed mid-write), is dropped with a warning; anywhere else it is an error naming the line.
 """
 from __future__ import annotations
 
 import csv
 import io
+import itertools
 import json
 import math
 import re
+from array import array
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
 # numpy rotation helpers (matrices act on column vectors; quaternions scalar-first w, x, y, z); also
 # public names of this module (tests and tools import them from here)
 from ..errors import TrackingFormatError
+from ..textfile import TextFile, open_text
 from ..mocap import bvh as bvh_mod
 from ..geom.rotations_np import (axis_rotation, euler_to_matrix, matrix_to_euler, matrix_to_quat, quat_slerp,
                            quat_to_matrix)
@@ -86,16 +93,6 @@ class RawRecording:
     meta: dict[str, str] = field(default_factory=dict)  # our writers' metadata header, if present
     default_convention: str = "openxr"  # what to assume when the data cannot tell handedness
     warnings: list[str] = field(default_factory=list)
-
-
-def _device_arrays(n: int) -> dict[str, np.ndarray]:
-    return {
-        "times": np.full(n, np.nan),
-        "pos": np.full((n, 3), np.nan),
-        "quat": np.full((n, 4), np.nan),
-        "valid": np.ones(n, dtype=bool),
-        "lines": np.zeros(n, dtype=np.int64),
-    }
 
 
 def _parse_meta(line: str) -> dict[str, str]:
@@ -215,18 +212,23 @@ def _time_units_from_name(name: str) -> str | None:
 _MISSING = {"", "nan", "-nan", "null", "none", "na", "n/a", "-", "?", "nil", "undefined"}
 
 
-def _read_text(path: str) -> str:
+def _open(path: str, what: str) -> TextFile:
     p = Path(path)
     if not p.is_file():
         raise _err(path, "file not found")
-    data = p.read_bytes()
-    if data[:2] in (b"\xff\xfe", b"\xfe\xff"):
-        return data.decode("utf-16")
-    try:
-        return data.decode("utf-8-sig")
-    except UnicodeDecodeError:
-        pass
-    return data.decode("latin-1")
+    return open_text(path, TrackingFormatError, what)
+
+
+def _content_lines(lines: Iterable[tuple[int, str]], meta: dict[str, str]) -> Iterator[tuple[int, str]]:
+    """Lines that are neither blank nor comments (# or //); our metadata header goes into ``meta``."""
+    for n, s in lines:
+        t = s.lstrip()
+        if not t:
+            continue
+        if t.startswith("#") or t.startswith("//"):
+            meta.update(_parse_meta(s))
+            continue
+        yield n, s
 
 
 def _sniff_delimiter(header: str) -> str | None:
@@ -235,12 +237,20 @@ def _sniff_delimiter(header: str) -> str | None:
     return best if counts[best] > 0 else None  # None = runs of whitespace
 
 
-def _split_rows(lines: list[tuple[int, str]], delim: str | None) -> list[tuple[int, list[str]]]:
+def _split_line(s: str, delim: str | None) -> tuple[list[str], str | None]:
+    """(cells, problem) of one line: csv quoting within the line; a quote left open is a problem (a tracking
+    file never continues a field on the next line), so is a line the csv module refuses."""
     if delim is None:
-        return [(n, s.split()) for n, s in lines]
-    reader = csv.reader(io.StringIO("\n".join(s for _, s in lines)), delimiter=delim, skipinitialspace=True)
-    rows = list(reader)
-    return [(n, [c.strip() for c in r]) for (n, _), r in zip(lines, rows)]
+        return s.split(), None
+    if '"' not in s:
+        return [c.strip() for c in s.split(delim)], None
+    if s.count('"') % 2:
+        return [c.strip() for c in s.split(delim)], "unclosed quote (\")"
+    try:
+        row = next(csv.reader([s], delimiter=delim, skipinitialspace=True))
+    except csv.Error as e:
+        return [], f"malformed CSV ({e})"
+    return [c.strip() for c in row], None
 
 
 def _number(path: str, cell: str, line: int, col: str, decimal_comma: bool) -> float:
@@ -274,55 +284,56 @@ def _resolve_column(path: str, header: list[str], key: str, col: Any, line: int)
 
 
 def read_csv(path: str, mapping: Mapping[str, Any] | None = None) -> RawRecording:
-    """Read a wide or long CSV/TSV tracking file (see module docstring)."""
+    """Read a wide or long CSV/TSV tracking file (see module docstring).
+
+    Header first and streaming: the header decides the layout and columns (a file whose first line is not
+    a tracking header is refused before the rest is read), then each row goes straight into one float64
+    array of the columns used, so memory stays near 8 bytes per value kept.
+    """
     path = str(path)
-    text = _read_text(path)
     meta: dict[str, str] = {}
-    lines: list[tuple[int, str]] = []
-    for n, s in enumerate(text.splitlines(), start=1):
-        if not s.strip():
-            continue
-        if s.lstrip().startswith("#") or s.lstrip().startswith("//"):
-            meta.update(_parse_meta(s))
-            continue
-        lines.append((n, s))
-    if not lines:
-        raise _err(path, "file is empty (no header, no data)")
-    delim = _sniff_delimiter(lines[0][1])
-    rows = _split_rows(lines, delim)
-    header_line, header = rows[0]
-    if all(_looks_number(h) for h in header):
-        if not mapping:
-            raise _err(path, "no header row: the first line holds numbers; name the columns or pass mapping= "
-                       "with 0-based column indices", header_line)
-        header, data = [f"column{i}" for i in range(len(header))], rows  # headerless: columns by index
-    else:
-        header = [h.strip().strip('"') for h in header]
-        data = rows[1:]
-    if not data:
-        raise _err(path, "no data rows after the header", header_line)
-    decimal_comma = delim == ";"
     mapping = dict(mapping or {})
     for k in mapping:
         if k not in MAPPING_KEYS:
             raise TrackingFormatError(f"mapping key {k!r} is not one of: time, <dev>.pos.x..z, <dev>.rot.x..w "
-                             "(dev = head/left/right), device, pos.x..z, rot.x..w, device.<dev>")
-    cols = {k: _resolve_column(path, header, k, v, header_line) for k, v in mapping.items() if not k.startswith("device.")}
-    long_layout = "device" in cols or any(k in cols for k in _LONG_KEYS[1:])
-    if not long_layout and not any(k in cols for k in _WIDE_KEYS):
-        long_layout = _find_device_column(header) is not None and not _has_wide_columns(header)
+                                      "(dev = head/left/right), device, pos.x..z, rot.x..w, device.<dev>")
+    with _open(path, "a CSV/TSV tracking file") as f:
+        lines = _content_lines(f.lines(), meta)
+        first = next(lines, None)
+        if first is None:
+            raise _err(path, "file is empty (no header, no data)")
+        header_line, header_text = first
+        delim = _sniff_delimiter(header_text)
+        header, problem = _split_line(header_text, delim)
+        if problem:
+            raise _err(path, f"header: {problem}", header_line)
+        rows: Iterable[tuple[int, str]] = lines
+        if all(_looks_number(h) for h in header):
+            if not mapping:
+                raise _err(path, "no header row: the first line holds numbers; name the columns or pass mapping= "
+                           "with 0-based column indices", header_line)
+            header = [f"column{i}" for i in range(len(header))]  # headerless: columns by index
+            rows = itertools.chain([first], lines)
+        else:
+            header = [h.strip().strip('"') for h in header]
+        decimal_comma = delim == ";"
+        cols = {k: _resolve_column(path, header, k, v, header_line) for k, v in mapping.items()
+                if not k.startswith("device.")}
+        long_layout = "device" in cols or any(k in cols for k in _LONG_KEYS[1:])
+        if not long_layout and not any(k in cols for k in _WIDE_KEYS):
+            long_layout = _find_device_column(header) is not None and not _has_wide_columns(header)
 
-    time_col = cols.get("time")
-    if time_col is None and "time" not in mapping:
-        time_col = _find_time_column(header)
-    time_key = header[time_col] if time_col is not None else ""
-    rec = RawRecording(path=path, fmt="csv_long" if long_layout else "csv", devices={}, time_key=time_key,
-                       time_units=_time_units_from_name(time_key) if time_key else None, meta=meta,
-                       default_convention="unity")
-    if long_layout:
-        _read_long(path, header, header_line, data, cols, mapping, time_col, decimal_comma, rec)
-    else:
-        _read_wide(path, header, header_line, data, cols, time_col, decimal_comma, rec)
+        time_col = cols.get("time")
+        if time_col is None and "time" not in mapping:
+            time_col = _find_time_column(header)
+        time_key = header[time_col] if time_col is not None else ""
+        rec = RawRecording(path=path, fmt="csv_long" if long_layout else "csv", devices={}, time_key=time_key,
+                           time_units=_time_units_from_name(time_key) if time_key else None, meta=meta,
+                           default_convention="unity")
+        if long_layout:
+            _read_long(path, header, header_line, rows, delim, cols, mapping, time_col, decimal_comma, rec)
+        else:
+            _read_wide(path, header, header_line, rows, delim, cols, time_col, decimal_comma, rec)
     return rec
 
 
@@ -360,7 +371,52 @@ def _expected_wide() -> str:
             "position x/y/z and quaternion x/y/z/w columns, e.g. head_pos_x ... head_rot_w")
 
 
-def _read_wide(path, header, header_line, data, cols, time_col, decimal_comma, rec) -> None:
+class _RowBuffer:
+    """Numbers of the used columns, row after row, in one growing float64 buffer (plus each row's line).
+
+    A row with a problem (too few fields, an open quote) is held back: if another row follows it is an
+    error naming its line; if it is the last row of the file (a logger killed mid-write) it is dropped
+    with a warning."""
+
+    def __init__(self, path: str, header: list[str], take: list[int], decimal_comma: bool) -> None:
+        self.path, self.header, self.take, self.decimal_comma = path, header, take, decimal_comma
+        self.need = max(take) if take else -1
+        self.values = array("d")
+        self.lines = array("q")
+        self.pending: tuple[int, str, int] | None = None
+
+    def row(self, line: int, cells: list[str], problem: str | None) -> bool:
+        """Check one row; True when its numbers may be added (``add``)."""
+        if self.pending is not None:
+            raise _err(self.path, self.pending[1], self.pending[0])
+        if problem is None and len(cells) <= self.need:
+            problem = f"row has {len(cells)} fields, the header has {len(self.header)}"
+        if problem is not None:
+            self.pending = (line, problem, len(cells))
+            return False
+        return True
+
+    def add(self, line: int, cells: list[str]) -> None:
+        try:
+            vals = [float(cells[k]) for k in self.take]
+        except ValueError:  # missing markers, decimal commas, text: the slow path names the column
+            vals = [_number(self.path, cells[k], line, self.header[k], self.decimal_comma) for k in self.take]
+        self.values.extend(vals)
+        self.lines.append(line)
+
+    def finish(self, rec: RawRecording, header_line: int) -> tuple[np.ndarray, np.ndarray]:
+        if self.pending is not None:
+            line, problem, n = self.pending
+            what = f"{n} of {len(self.header)} fields" if problem.startswith("row has") else f"an {problem}"
+            rec.warnings.append(f"{self.path}: line {line}: last row has {what} (truncated?); ignored")
+        if not self.lines:
+            raise _err(self.path, "no data rows after the header" if self.pending is None else
+                       "no complete data rows after the header", header_line)
+        data = np.frombuffer(self.values, dtype=np.float64).reshape(len(self.lines), len(self.take))
+        return data, np.frombuffer(self.lines, dtype=np.int64)
+
+
+def _read_wide(path, header, header_line, rows, delim, cols, time_col, decimal_comma, rec) -> None:
     slots: dict[str, int] = {k: v for k, v in cols.items() if k in _WIDE_KEYS}
     pending: dict[str, list[int]] = {}
     for i, h in enumerate(header):
@@ -383,7 +439,7 @@ def _read_wide(path, header, header_line, data, cols, time_col, decimal_comma, r
         if key in slots:
             continue
         if len(idx) > 1:
-            raise _err(path, f"ambiguous columns for {key}: {', '.join(repr(header[i]) for i in idx)}; "
+            raise _err(path, f"ambiguous columns for {key}: {', '.join(repr(header[i]) for i in idx[:6])}; "
                        "pass mapping= to choose", header_line)
         slots[key] = idx[0]
     missing = [k for k in _WIDE_KEYS if k not in slots]
@@ -397,38 +453,26 @@ def _read_wide(path, header, header_line, data, cols, time_col, decimal_comma, r
         raise _err(path, f"missing columns for {', '.join(devs_missing)} ({', '.join(missing[:6])}"
                    f"{', ...' if len(missing) > 6 else ''}); expected {_expected_wide()}; "
                    f"found: {_list_names(header)}", header_line)
-    n = len(data)
-    arrays = {d: _device_arrays(n) for d in DEVICES}
-    times = np.full(n, np.nan)
-    need = max(list(slots.values()) + ([time_col] if time_col is not None else []))
-    keep = np.ones(n, dtype=bool)
-    for r, (line, cells) in enumerate(data):
-        if len(cells) <= need:
-            if r == n - 1:  # a logger killed mid-write leaves a short last line
-                rec.warnings.append(f"{path}: line {line}: last row has {len(cells)} of {len(header)} fields "
-                                    "(truncated?); ignored")
-                keep[r] = False
-                continue
-            raise _err(path, f"row has {len(cells)} fields, the header has {len(header)}", line)
-        if time_col is not None:
-            times[r] = _number(path, cells[time_col], line, header[time_col], decimal_comma)
-        else:
-            times[r] = r
-        for dev in DEVICES:
-            a = arrays[dev]
-            a["lines"][r] = line
-            for j, c in enumerate("xyz"):
-                k = slots[f"{dev}.pos.{c}"]
-                a["pos"][r, j] = _number(path, cells[k], line, header[k], decimal_comma)
-            for j, c in enumerate("wxyz"):
-                k = slots[f"{dev}.rot.{c}"]
-                a["quat"][r, j] = _number(path, cells[k], line, header[k], decimal_comma)
-    for dev in DEVICES:
-        a = arrays[dev]
-        rec.devices[dev] = RawDevice(times[keep], a["pos"][keep], a["quat"][keep], a["valid"][keep], a["lines"][keep])
+    take = ([time_col] if time_col is not None else []) + [
+        slots[f"{dev}.{q}.{c}"] for dev in DEVICES for q, cs in (("pos", "xyz"), ("rot", "wxyz")) for c in cs]
+    buf = _RowBuffer(path, header, take, decimal_comma)
+    for line, s in rows:
+        cells, problem = _split_line(s, delim)
+        if buf.row(line, cells, problem):
+            buf.add(line, cells)
+    data, lines = buf.finish(rec, header_line)
+    n = len(lines)
+    o = 1 if time_col is not None else 0
+    times = data[:, 0] if time_col is not None else np.arange(n, dtype=np.float64)
+    for j, dev in enumerate(DEVICES):
+        a = o + 7 * j
+        rec.devices[dev] = RawDevice(times, data[:, a:a + 3], data[:, a + 3:a + 7], np.ones(n, dtype=bool), lines)
 
 
-def _read_long(path, header, header_line, data, cols, mapping, time_col, decimal_comma, rec) -> None:
+_MAX_IGNORED_NAMES = 100  # distinct unknown device values remembered for the warning
+
+
+def _read_long(path, header, header_line, rows, delim, cols, mapping, time_col, decimal_comma, rec) -> None:
     dcol = cols.get("device")
     if dcol is None:
         dcol = _find_device_column(header)
@@ -449,46 +493,51 @@ def _read_long(path, header, header_line, data, cols, mapping, time_col, decimal
         raise _err(path, f"long layout: missing columns {', '.join(missing)}; expected time, device, px, py, pz, "
                    f"qx, qy, qz, qw (or pos_x.., rot_x..); found: {_list_names(header)}", header_line)
     value_map = {str(v).lower(): k.split(".", 1)[1] for k, v in mapping.items() if k.startswith("device.")}
-    per_dev: dict[str, list[tuple[int, list[str]]]] = {d: [] for d in DEVICES}
+    take = ([time_col] if time_col is not None else []) + [slots[f"pos.{c}"] for c in "xyz"] + [
+        slots[f"rot.{c}"] for c in "wxyz"]
+    buf = _RowBuffer(path, header, take + [dcol], decimal_comma)
+    buf.take = take  # the device column is checked for presence, not parsed as a number
+    which = array("b")
+    known: dict[str, int] = {}
     ignored: dict[str, int] = {}
-    need = max(list(slots.values()) + [dcol] + ([time_col] if time_col is not None else []))
-    for r, (line, cells) in enumerate(data):
-        if len(cells) <= need:
-            if r == len(data) - 1:
-                rec.warnings.append(f"{path}: line {line}: last row has {len(cells)} of {len(header)} fields "
-                                    "(truncated?); ignored")
-                continue
-            raise _err(path, f"row has {len(cells)} fields, the header has {len(header)}", line)
-        v = cells[dcol].strip().strip('"')
-        dev = value_map.get(v.lower()) if value_map else None
-        if dev is None and not value_map:
-            dev = device_of_value(v)
-        if dev is None:
-            ignored[v] = ignored.get(v, 0) + 1
+    for line, s in rows:
+        cells, problem = _split_line(s, delim)
+        if not buf.row(line, cells, problem):
             continue
-        per_dev[dev].append((line, cells))
-    empty = [d for d in DEVICES if not per_dev[d]]
+        v = cells[dcol].strip().strip('"')
+        d = known.get(v)
+        if d is None:
+            dev = value_map.get(v.lower()) if value_map else None
+            if dev is None and not value_map:
+                dev = device_of_value(v)
+            d = DEVICES.index(dev) if dev is not None else -1
+            if len(known) < 10_000:
+                known[v] = d
+        if d < 0:
+            key = v if (v in ignored or len(ignored) < _MAX_IGNORED_NAMES) else "(other values)"
+            ignored[key] = ignored.get(key, 0) + 1
+            continue
+        buf.add(line, cells)
+        which.append(d)
+    if not buf.lines and not ignored:
+        buf.finish(rec, header_line)  # raises: no data rows
+    which_np = np.frombuffer(which, dtype=np.int8) if which else np.zeros(0, dtype=np.int8)
+    empty = [d for i, d in enumerate(DEVICES) if not (which_np == i).any()]
     if empty:
         raise _err(path, f"no rows for device(s) {', '.join(empty)} in column {header[dcol]!r}; device values "
-                   f"found: {_list_names(sorted(set(ignored)) + [d for d in DEVICES if per_dev[d]])}; "
+                   f"found: {_list_names(sorted(set(ignored)) + [d for d in DEVICES if d not in empty])}; "
                    "pass mapping={'device.head': ..., 'device.left': ..., 'device.right': ...}", header_line)
+    data, lines = buf.finish(rec, header_line)
     if ignored:
         rec.warnings.append(f"{path}: ignored rows of other devices: "
-                            + ", ".join(f"{k!r} ({v})" for k, v in sorted(ignored.items())))
-    for dev in DEVICES:
-        rows = per_dev[dev]
-        a = _device_arrays(len(rows))
-        for r, (line, cells) in enumerate(rows):
-            a["lines"][r] = line
-            a["times"][r] = (_number(path, cells[time_col], line, header[time_col], decimal_comma)
-                             if time_col is not None else r)
-            for j, c in enumerate("xyz"):
-                k = slots[f"pos.{c}"]
-                a["pos"][r, j] = _number(path, cells[k], line, header[k], decimal_comma)
-            for j, c in enumerate("wxyz"):
-                k = slots[f"rot.{c}"]
-                a["quat"][r, j] = _number(path, cells[k], line, header[k], decimal_comma)
-        rec.devices[dev] = RawDevice(a["times"], a["pos"], a["quat"], a["valid"], a["lines"])
+                            + ", ".join(f"{k!r} ({v})" for k, v in sorted(ignored.items())[:20]))
+    o = 1 if time_col is not None else 0
+    for i, dev in enumerate(DEVICES):
+        m = which_np == i
+        sub = data[m]
+        times = sub[:, 0] if time_col is not None else np.arange(len(sub), dtype=np.float64)
+        rec.devices[dev] = RawDevice(times, sub[:, o:o + 3], sub[:, o + 3:o + 7], np.ones(len(sub), dtype=bool),
+                                     lines[m])
 
 
 _WIDE_STYLES: dict[str, tuple[str, dict[str, str], str, str]] = {
@@ -597,14 +646,17 @@ def _json_numbers(path, value, line, fieldname, n) -> np.ndarray:
                 continue
             raise _err(path, f"{fieldname}[{i}]: non-numeric value {_short(v)}", line)
         else:
-            out[i] = float(v)
+            try:
+                out[i] = float(v)
+            except OverflowError:  # an integer beyond float range: corrupt, flagged like inf
+                out[i] = math.inf
     return out
 
 
 def _json_matrix(path, value, line, fieldname) -> np.ndarray:
     flat = value
     if isinstance(value, (list, tuple)) and value and isinstance(value[0], (list, tuple)):
-        if len(value) not in (3, 4) or any(len(r) != 4 for r in value):
+        if len(value) not in (3, 4) or any(not isinstance(r, (list, tuple)) or len(r) != 4 for r in value):
             raise _err(path, f"{fieldname}: expected a 3x4 or 4x4 matrix, found {_short(value)}", line)
         flat = [v for r in value[:3] for v in r]
     elif isinstance(value, (list, tuple)) and len(value) in (12, 16):
@@ -624,7 +676,8 @@ def _bare_key(k: Any) -> str:
     return s
 
 
-def _json_pose(path: str, rec: Any, line: int, dev: str, quat_order: str) -> tuple[np.ndarray, np.ndarray, bool]:
+def _json_pose(path: str, rec: Any, line: int, dev: str, quat_order: str,
+               depth: int = 0) -> tuple[np.ndarray, np.ndarray, bool]:
     """(pos (3,), quat wxyz (4,), valid) from one device record."""
     nan3, nan4 = np.full(3, np.nan), np.full(4, np.nan)
     if rec is None:
@@ -646,7 +699,9 @@ def _json_pose(path: str, rec: Any, line: int, dev: str, quat_order: str) -> tup
         m = _json_matrix(path, lk["pose"], line, f"{dev}.pose")
         return m[:, 3], matrix_to_quat(m[:, :3]), valid
     if "pose" in lk and isinstance(lk["pose"], Mapping):
-        p, q, v = _json_pose(path, lk["pose"], line, f"{dev}.pose", quat_order)
+        if depth >= 3:
+            raise _err(path, f"{dev}.pose: 'pose' objects nested more than 3 deep", line)
+        p, q, v = _json_pose(path, lk["pose"], line, f"{dev}.pose", quat_order, depth + 1)
         return p, q, v and valid
     for k in _MATRIX_KEYS:
         if k in lk and lk[k] is not None:
@@ -704,84 +759,245 @@ def _json_devices(path: str, obj: Mapping[str, Any], line: int) -> dict[str, Any
     return found
 
 
-def read_jsonl(path: str, quat_order: str = "auto") -> RawRecording:
-    """Read JSON Lines (one frame object per line), or a JSON array of frame objects."""
-    path = str(path)
-    text = _read_text(path)
-    stripped = text.strip()
-    if not stripped:
-        raise _err(path, "file is empty")
-    frames: list[tuple[int, Any]] = []
-    doc: Any = None
-    if stripped.startswith("["):
+def _json_error(path: str, e: json.JSONDecodeError, line: int) -> TrackingFormatError:
+    return _err(path, f"invalid JSON ({e.msg}, column {e.colno})", line)
+
+
+def _loads(path: str, s: str, line: int) -> Any:
+    try:
+        return json.loads(s)
+    except RecursionError:
+        raise _err(path, "JSON nested too deeply", line) from None
+
+
+def _jsonl_frames(path: str, lines: Iterator[tuple[int, str]], warnings: list[str]) -> Iterator[tuple[int, Any]]:
+    """One object per line; a last line that is not valid JSON (a logger killed mid-write) is dropped with a
+    warning, as a short last CSV row is; an invalid line anywhere else is an error naming it."""
+    pending: TrackingFormatError | None = None
+    for n, s in lines:
+        if not s.strip() or s.lstrip().startswith("//"):
+            continue
+        if pending is not None:
+            raise pending
         try:
-            doc = json.loads(stripped)
+            obj = _loads(path, s, n)
         except json.JSONDecodeError as e:
-            raise _err(path, f"invalid JSON ({e.msg}, column {e.colno})", e.lineno) from None
-    elif stripped.startswith("{"):
-        try:
-            json.loads(stripped.splitlines()[0])
-        except json.JSONDecodeError:
-            try:  # one pretty-printed document {"frames": [...]}
-                doc = json.loads(stripped)
-            except json.JSONDecodeError:
-                doc = None
-            if not (isinstance(doc, Mapping) and isinstance(doc.get("frames"), list)):
-                doc = None
-    if doc is not None:
-        if isinstance(doc, Mapping):
-            doc = doc["frames"]
-        frames = [(i + 1, f) for i, f in enumerate(doc)]
+            pending = _json_error(path, e, n)
+            continue
+        yield n, obj
+    if pending is not None:
+        warnings.append(f"{pending}: last line (truncated?); ignored")
+
+
+_MAX_ELEMENT = 1 << 20  # characters: no frame object comes near it (a bigger undecodable run is junk)
+_MAX_DOCUMENT = 64 << 20  # bytes of a JSON document other than an array / {"frames": [...]} read whole
+
+
+class _JsonStream:
+    """A JSON file's text read in chunks into a window that grows only as far as one value needs (a frame
+    array of any size, compact on one line or pretty-printed, in bounded memory)."""
+
+    def __init__(self, path: str, chunks: Iterator[str]) -> None:
+        self.path, self._chunks = path, chunks
+        self.buf, self.i = "", 0
+        self.line = 1  # file line of buf[0]
+        self.eof = False
+
+    def more(self) -> bool:
+        piece = next(self._chunks, None)
+        if piece is None:
+            self.eof = True
+            return False
+        if self.i > 65536 and self.i > len(self.buf) // 2:  # drop what is decoded
+            self.line += self.buf.count("\n", 0, self.i)
+            self.buf, self.i = self.buf[self.i:], 0
+        self.buf += piece
+        return True
+
+    def line_at(self, pos: int) -> int:
+        return self.line + self.buf.count("\n", 0, pos)
+
+    def skip_ws(self) -> bool:
+        """Move past whitespace (reading on); False at the end of the file."""
+        while True:
+            while self.i < len(self.buf) and self.buf[self.i] in " \t\r\n":
+                self.i += 1
+            if self.i < len(self.buf):
+                return True
+            if not self.more():
+                return False
+
+    def value(self, dec: json.JSONDecoder) -> Any:
+        """Decode the value at the cursor, reading on until it is complete, the file ends, or more than
+        ``_MAX_ELEMENT`` characters still do not decode (junk); retries only on doubling (linear work)."""
+        need = 0
+        while True:
+            avail = len(self.buf) - self.i
+            if avail >= need or self.eof:
+                try:
+                    obj, j = dec.raw_decode(self.buf, self.i)
+                    self.i = j
+                    return obj
+                except RecursionError:
+                    raise _err(self.path, "JSON nested too deeply", self.line_at(self.i)) from None
+                except json.JSONDecodeError as e:
+                    if self.eof or avail > _MAX_ELEMENT:
+                        raise _err(self.path, f"invalid JSON ({e.msg})", self.line_at(e.pos)) from None
+                    need = 2 * avail + 1
+            self.more()
+
+
+def _json_array_frames(path: str, stream: _JsonStream, closing: str = "") -> Iterator[tuple[int, Any]]:
+    """The elements of a JSON array (the cursor just after its "["), decoded one at a time; then
+    ``closing`` (e.g. "}" of a {"frames": [...]} document) and nothing else may follow."""
+    dec = json.JSONDecoder()
+    if not stream.skip_ws():
+        raise _err(path, "invalid JSON (the array is never closed)", stream.line_at(stream.i))
+    if stream.buf.startswith("]", stream.i):
+        stream.i += 1
     else:
-        for n, s in enumerate(text.splitlines(), start=1):
-            if not s.strip() or s.lstrip().startswith("//"):
-                continue
+        while True:
+            line = stream.line_at(stream.i)
+            yield line, stream.value(dec)
+            if not stream.skip_ws():
+                raise _err(path, "invalid JSON (the array is never closed)", stream.line_at(stream.i))
+            ch = stream.buf[stream.i]
+            stream.i += 1
+            if ch == "]":
+                break
+            if ch != ",":
+                raise _err(path, "invalid JSON (expected ',' or ']' between frames)", stream.line_at(stream.i - 1))
+            if not stream.skip_ws():
+                raise _err(path, "invalid JSON (the array is never closed)", stream.line_at(stream.i))
+    for c in closing:
+        if not stream.skip_ws() or stream.buf[stream.i] != c:
+            raise _err(path, f"invalid JSON (expected {c!r} after the frames)", stream.line_at(stream.i))
+        stream.i += 1
+    if stream.skip_ws():
+        raise _err(path, "invalid JSON (extra data after the frames)", stream.line_at(stream.i))
+
+
+_FRAMES_DOC = re.compile(r'\s*\{\s*"frames"\s*:\s*\[')
+
+
+def read_jsonl(path: str, quat_order: str = "auto") -> RawRecording:
+    """Read JSON Lines (one frame object per line), a JSON array of frame objects, or {"frames": [...]}.
+
+    Streaming: each frame is decoded and turned into numbers before the next is read (arrays too: the
+    text is read only as far as one frame needs); a file that does not start like JSON is refused after
+    its first line.
+    """
+    path = str(path)
+    warnings: list[str] = []
+    with _open(path, "a JSON Lines tracking file") as f:
+        frames: Iterable[tuple[int, Any]]
+        head = next(f.chunks(4096), "")
+        if head.lstrip().startswith("[") or _FRAMES_DOC.match(head):  # any layout, even one long line
+            stream = _JsonStream(path, f.chunks())
+            while not _FRAMES_DOC.match(stream.buf) and not stream.buf.lstrip().startswith("[") and stream.more():
+                pass
+            m = _FRAMES_DOC.match(stream.buf)
+            if m:
+                stream.i = m.end()
+            else:
+                stream.skip_ws()
+                stream.i += 1  # the "["
+            frames = _json_array_frames(path, stream, closing="}" if m else "")
+        else:
+            lines = f.lines()
+            first = next(((n, s) for n, s in lines if s.strip() and not s.lstrip().startswith("//")), None)
+            if first is None:
+                raise _err(path, "file is empty")
+            n0, s0 = first
+            st = s0.lstrip()
             try:
-                frames.append((n, json.loads(s)))
+                obj = _loads(path, s0, n0)
+                frames = itertools.chain([(n0, obj)], _jsonl_frames(path, lines, warnings))
             except json.JSONDecodeError as e:
-                raise _err(path, f"invalid JSON ({e.msg}, column {e.colno})", n) from None
+                # maybe one multi-line document {"frames": [...]}: only if the first line is a prefix of one
+                if not st.startswith("{") or e.pos < len(s0.rstrip()):
+                    raise _json_error(path, e, n0) from None
+                stream = _JsonStream(path, f.chunks())
+                while len(stream.buf) < 65536 and not _FRAMES_DOC.match(stream.buf) and stream.more():
+                    pass
+                m = _FRAMES_DOC.match(stream.buf)
+                if m:
+                    stream.i = m.end()
+                    frames = _json_array_frames(path, stream, closing="}")
+                else:
+                    if f.size > _MAX_DOCUMENT:
+                        raise _err(path, f"a JSON document of {f.size:,} bytes that is not a frame array: write "
+                                   "one frame object per line (JSON Lines)", n0)
+                    while stream.more():
+                        pass
+                    try:
+                        doc = _loads(path, stream.buf, n0)
+                    except json.JSONDecodeError:
+                        raise _json_error(path, e, n0) from None
+                    if not (isinstance(doc, Mapping) and isinstance(doc.get("frames"), list)):
+                        raise _err(path, "a JSON document needs a \"frames\" list (or write one frame object per "
+                                   "line)", n0)
+                    frames = ((i + 1, fr) for i, fr in enumerate(doc["frames"]))
+        rec = _frames_to_raw(path, frames, quat_order)
+    rec.warnings[:0] = warnings
+    return rec
+
+
+def _time_value(path: str, tv: Any, key: str, line: int) -> float:
+    if tv is None:
+        return math.nan
+    if isinstance(tv, bool) or not isinstance(tv, (int, float)):
+        raise _err(path, f"{key}: non-numeric value {_short(tv)}", line)
+    try:
+        return float(tv)
+    except OverflowError:  # an integer beyond float range: a corrupt value, flagged like inf
+        return math.inf
+
+
+def _frames_to_raw(path: str, frames: Iterable[tuple[int, Any]], quat_order: str) -> RawRecording:
+    it = iter(frames)
     meta: dict[str, str] = {}
-    if frames and isinstance(frames[0][1], Mapping) and set(frames[0][1]) == {"meta"}:
-        meta = {str(k): str(v) for k, v in dict(frames[0][1]["meta"]).items()}
-        frames = frames[1:]
-    if not frames:
+    first = next(it, None)
+    if first is not None and isinstance(first[1], Mapping) and set(first[1]) == {"meta"}:
+        if not isinstance(first[1]["meta"], Mapping):
+            raise _err(path, f"meta: expected an object, found {_short(first[1]['meta'])}", first[0])
+        meta = {str(k): str(v) for k, v in first[1]["meta"].items()}
+        first = next(it, None)
+    if first is None:
         raise _err(path, "no frames")
-    n = len(frames)
-    arrays = {d: _device_arrays(n) for d in DEVICES}
-    times = np.full(n, np.nan)
+    times = array("d")
+    pos = {d: array("d") for d in DEVICES}
+    quat = {d: array("d") for d in DEVICES}
+    valid = {d: array("b") for d in DEVICES}
+    lines = array("q")
     time_key = ""
-    for r, (line, obj) in enumerate(frames):
+    for r, (line, obj) in enumerate(itertools.chain([first], it)):
         if not isinstance(obj, Mapping):
             raise _err(path, f"expected one JSON object per frame, found {_short(obj)}", line)
         if r == 0:
             keys = {str(k).lower(): str(k) for k in obj}
             time_key = next((keys[k] for k in _JSON_TIME_KEYS if k in keys), "")
-        if time_key:
-            tv = obj.get(time_key)
-            if tv is None:
-                times[r] = math.nan
-            elif isinstance(tv, bool) or not isinstance(tv, (int, float)):
-                raise _err(path, f"{time_key}: non-numeric value {_short(tv)}", line)
-            else:
-                times[r] = float(tv)
-        else:
-            times[r] = r
+        times.append(_time_value(path, obj.get(time_key), time_key, line) if time_key else float(r))
         devs = _json_devices(path, obj, line)
         if r == 0 and len(devs) < 3:
             missing = [d for d in DEVICES if d not in devs]
             raise _err(path, f"no {', '.join(missing)} device found; expected keys like head/hmd, left/left_hand/"
                        f"left_controller, right/...; found keys: {_list_names([str(k) for k in obj])}", line)
+        lines.append(line)
         for d in DEVICES:
-            a = arrays[d]
-            a["lines"][r] = line
             p, q, v = _json_pose(path, devs.get(d), line, d, quat_order)
-            a["pos"][r], a["quat"][r], a["valid"][r] = p, q, v
+            pos[d].extend(p.tolist())
+            quat[d].extend(q.tolist())
+            valid[d].append(bool(v))
     rec = RawRecording(path=path, fmt="jsonl", devices={}, time_key=time_key,
                        time_units=_time_units_from_name(time_key) if time_key else None, meta=meta,
                        default_convention="openxr")
+    t = np.frombuffer(times, dtype=np.float64)
+    ln = np.frombuffer(lines, dtype=np.int64)
     for d in DEVICES:
-        a = arrays[d]
-        rec.devices[d] = RawDevice(times.copy(), a["pos"], a["quat"], a["valid"], a["lines"])
+        rec.devices[d] = RawDevice(t, np.frombuffer(pos[d], dtype=np.float64).reshape(-1, 3),
+                                   np.frombuffer(quat[d], dtype=np.float64).reshape(-1, 4),
+                                   np.frombuffer(valid[d], dtype=np.int8).astype(bool), ln)
     return rec
 
 

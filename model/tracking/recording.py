@@ -29,21 +29,35 @@ Then the device -> joint offset: ``T_joint = T_device @ T_offset`` with ``T_offs
 in the device frame (see ``offset_preset``). ``offsets="none"`` means the file already holds joint
 poses (as our writers produce with ``offsets="none"``).
 
-Auto-detection (each decision is recorded in ``Tracking.info`` and low-confidence ones in warnings)
+Auto-detection (each decision is recorded in ``Tracking.info`` and low-confidence ones in warnings;
+the convention and device-offset detectors live in ``detect.py``)
 -------------------------------------------------------------------------------------------------
 - a metadata header written by our writers wins (``# mmd-tracking: convention=... units=...``);
 - units: the median head-hand distance (about 0.55 m for a person holding controllers) picks m/cm/mm;
   this does not depend on where the origin is (floor or eye level); without hands, head height;
 - up axis (Y or Z), "gravity": the head is consistently above the hands, its height is roughly
   constant (and 0.5-2.3 m when the origin is on the floor), and some HMD axis stays aligned with it;
-- handedness (openxr vs unity for Y-up): the left controller must be on the subject's left. The
-  subject's facing direction comes from the HMD rotating about the neck (the eyes move forward of the
-  pivot) or, failing that, from the hands being in front of the head. Auto cannot know handedness
-  when the hands stay at the sides and the head barely turns, nor for a Z-up left-handed source: then
-  the format's default is used (CSV: unity, JSON/BVH: openxr) and a warning says so;
+- handedness (openxr vs unity for Y-up): a wrong handedness mirrors positions front to back while the
+  HMD's facing stays, so walking forwards, the eyes turning in front of the neck and the hands in front
+  of the head tell them apart. Auto cannot know handedness when the performer stands still with the
+  hands at the sides and the head barely turns, nor for a Z-up left-handed source: then the format's
+  default is used (CSV: unity, JSON/BVH: openxr) and a warning says so;
+- device offsets (``offsets="auto"``): header, joint vs device poses, a calibration T-pose, device
+  names, head-to-hand geometry (detect.choose_offsets);
 - time units: the time column's name (``time_ms``), else the median sample interval
   (about 1/90 s) picks s/ms/us/ns; frame numbers (a ``frame`` column or no time column) use
   ``frame_rate`` (default ``fps``).
+
+Bounds and repairs (before anything is allocated by time; each repair is a warning naming the file lines)
+-----------------------------------------------------------------------------------------------------------
+- corrupt samples (inf, |position| > 1e6 file units, |quaternion component| > 1e3) are dropped and
+  interpolated, up to max(10, 5 %) of a device's samples; more refuse the file;
+- a few samples whose time lies far (> 5 s and > 100 intervals) from all the others are dropped;
+- the rest must span at most ``geom.resample.MAX_DURATION_S`` (10 h) at a median rate of 1-1000 Hz,
+  else an error suggesting ``time_units=``;
+- units: hands more than 5 m or less than 5 cm from the head (0.55 m is typical) with another unit fitting
+  is an error naming it (``units='mm'``, ``--units mm``); merely unusual distances are a warning;
+- single-sample glitches (a jump of > 1 m and straight back, faster than 20 m/s) are dropped.
 """
 from __future__ import annotations
 
@@ -55,10 +69,11 @@ from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import numpy as np
 
+from . import detect
 from . import formats as tf
 from ..mocap.bvh import write_bvh
 from ..geom.frames import OPENXR_TO_BLENDER, UNITY_TO_BLENDER, Y_UP_TO_Z_UP
-from ..geom.resample import output_times, sample_tracks
+from ..geom.resample import check_duration, check_rate, output_times, sample_tracks
 from ..geom.rotations_np import axis_rotation, matrix_to_quat, project_to_rotation, quat_to_matrix
 from ..errors import OptionError, TrackingFormatError
 from .formats import DEVICES, RawDevice, RawRecording
@@ -69,7 +84,8 @@ if TYPE_CHECKING:  # pragma: no cover
 __all__ = [
     "Tracking", "TrackingFormatError", "Offsets", "CONVENTIONS", "OFFSET_PRESETS", "FORMATS",
     "load_tracking", "tracking_from_matrices", "write_tracking", "write_device_recording",
-    "offset_preset", "calibrate_from_tpose", "apply_offsets", "resample_tracking", "convention_basis",
+    "offset_preset", "calibrate_from_tpose", "apply_offsets", "remove_offsets", "resample_tracking",
+    "convention_basis",
 ]
 
 CONVENTIONS: tuple[str, ...] = ("blender", "openxr", "unity", "blender_xr")
@@ -259,6 +275,19 @@ def apply_offsets(tracking: Tracking, offsets: str | Offsets | Mapping[str, Any]
                    info={**tracking.info, "offsets": off.name})
 
 
+def remove_offsets(tracking: Tracking, offsets: str | Offsets | Mapping[str, Any] | None = None) -> Tracking:
+    """Joint poses back to device poses: the inverse of ``apply_offsets`` (default: the offsets the
+    tracking was loaded with, ``info["offsets_matrices"]``, e.g. after offsets="auto")."""
+    if offsets is None:
+        if "offsets_matrices" not in tracking.info:
+            raise OptionError(f"{tracking.source or 'tracking'}: no offsets recorded; pass them")
+        offsets = tracking.info["offsets_matrices"]
+    off = _as_offsets(offsets)
+    return replace(tracking, head=tracking.head @ _inv(off.head), left=tracking.left @ _inv(off.left),
+                   right=tracking.right @ _inv(off.right), warnings=list(tracking.warnings),
+                   info={**tracking.info, "offsets": "none"})
+
+
 def _to_matrix(pos: np.ndarray, quat: np.ndarray) -> np.ndarray:
     out = np.zeros(pos.shape[:-1] + (4, 4))
     out[..., :3, :3] = quat_to_matrix(quat)
@@ -295,23 +324,28 @@ class _Clean:
 
 
 def _clean_device(path: str, name: str, dev: RawDevice, tscale: float, warnings: list[str],
-                  logger: bool = True, origin: float = 0.0) -> _Clean:
+                  logger: bool = True, origin: float = 0.0, drop: np.ndarray | None = None) -> _Clean:
     """Valid samples of one device, sorted, deduplicated; ``logger`` data also loses zeroed and
-    frozen samples (what loggers write when tracking is lost; scene objects may rest at the origin)."""
-    t = (dev.times - origin) * tscale
-    pos, quat = dev.pos, dev.quat
-    norm = np.linalg.norm(quat, axis=-1)
-    ok = dev.valid & np.isfinite(t) & np.isfinite(pos).all(-1) & np.isfinite(quat).all(-1) & (norm > 1e-6)
+    frozen samples (what loggers write when tracking is lost; scene objects may rest at the origin).
+    ``drop``: samples already refused by ``_screen_samples`` (reported there)."""
+    drop = np.zeros(len(dev.times), dtype=bool) if drop is None else drop
+    with np.errstate(over="ignore", invalid="ignore"):
+        t = (dev.times - origin) * tscale
+        pos, quat = dev.pos, dev.quat
+        norm = np.linalg.norm(quat, axis=-1)
+    ok = (dev.valid & ~drop & np.isfinite(t) & np.isfinite(pos).all(-1) & np.isfinite(quat).all(-1)
+          & (norm > 1e-6))
     zeroed = ok & (np.abs(pos).max(-1) == 0) & ((np.abs(quat[:, 1:]).max(-1) == 0)) & logger
     if zeroed.any():
         warnings.append(f"{name}: {int(zeroed.sum())} samples with zero position and identity/zero rotation "
                         "treated as lost tracking")
         ok &= ~zeroed
-    nbad = int((~ok).sum())
+    missing = ~ok & ~drop
+    nbad = int(missing.sum())
     if not ok.any():
         raise TrackingFormatError(path=path, message=f"no valid samples for {name} (all {len(t)} are missing, NaN or flagged invalid)")
     if nbad:
-        warnings.append(f"{name}: {nbad} of {len(t)} samples missing/NaN/invalid")
+        warnings.append(f"{name}: {nbad} of {len(t)} samples missing/NaN/invalid ({_line_list(dev.lines[missing])})")
     idx = np.nonzero(ok)[0]
     nn = norm[idx]
     if np.median(np.abs(nn - 1.0)) > 0.01:
@@ -341,6 +375,181 @@ def _clean_device(path: str, name: str, dev: RawDevice, tscale: float, warnings:
     return _Clean(t[idx], p, q, dev.lines[idx])
 
 
+# What no tracker writes (file units: 1e6 is 1 km in mm): such a sample is corrupt, not lost tracking.
+_POS_LIMIT = 1e6
+_QUAT_LIMIT = 1e3
+_CORRUPT_MAX = (10, 0.05)  # refuse a file with more corrupt samples than max(10, 5 %) of a device's
+_OUTLIER_GAP_S = 5.0  # a time this far (and 100 intervals) from the rest of the samples may be an outlier
+
+
+def _line_list(lines: np.ndarray, n: int = 6) -> str:
+    """'line 12' or 'lines 12, 40-45, 50, ... (+3 more)' for file line numbers."""
+    ls = np.unique(np.asarray(lines, dtype=np.int64))
+    if len(ls) == 0:
+        return "no lines"
+    if len(ls) == 1:
+        return f"line {ls[0]}"
+    breaks = np.nonzero(np.diff(ls) != 1)[0]
+    starts = np.concatenate([[0], breaks + 1])
+    ends = np.concatenate([breaks, [len(ls) - 1]])
+    parts = [f"{ls[a]}" if a == b else f"{ls[a]}-{ls[b]}" for a, b in zip(starts[:n], ends[:n])]
+    more = f", ... (+{len(starts) - n} more)" if len(starts) > n else ""
+    return "lines " + ", ".join(parts) + more
+
+
+def _time_outliers(t: np.ndarray, usable: np.ndarray) -> np.ndarray:
+    """Samples whose time lies far from the rest (a small cluster beyond a huge gap): one bad timestamp
+    must not stretch a 2 s take to 10 hours. Returns a mask over ``t`` (seconds)."""
+    out = np.zeros(len(t), dtype=bool)
+    idx = np.nonzero(usable & np.isfinite(t))[0]
+    if len(idx) < 3:
+        return out
+    order = idx[np.argsort(t[idx], kind="stable")]
+    dt = np.diff(t[order])
+    steps = dt[dt > 0]
+    if not len(steps):
+        return out
+    cuts = np.nonzero(dt > max(_OUTLIER_GAP_S, 100 * float(np.median(steps))))[0]
+    if not len(cuts):
+        return out
+    bounds = np.concatenate([[0], cuts + 1, [len(order)]])
+    sizes = np.diff(bounds)
+    for a, b, size in zip(bounds[:-1], bounds[1:], sizes):
+        if size < sizes.max() and size <= max(4, 0.002 * len(order)):  # a few rows, not a second session
+            out[order[a:b]] = True
+    return out
+
+
+def _screen_samples(rec: RawRecording, tscale: float, warnings: list[str]) -> dict[str, np.ndarray]:
+    """Per device, the samples to drop before anything else looks at the data: corrupt values (inf, out of
+    range) and timestamps far outside the rest of the recording. A few are dropped and interpolated with
+    a warning naming their lines (one warning for devices that share the rows); many refuse the file."""
+    drop, notes = {}, {}
+    for d in DEVICES:
+        dev = rec.devices[d]
+        with np.errstate(over="ignore", invalid="ignore"):
+            t = dev.times * tscale
+            corrupt = dev.valid & (np.isinf(t) | np.isinf(dev.pos).any(-1) | (np.abs(dev.pos) > _POS_LIMIT).any(-1)
+                                   | np.isinf(dev.quat).any(-1) | (np.abs(dev.quat) > _QUAT_LIMIT).any(-1))
+        n, nc = len(t), int(corrupt.sum())
+        if nc > max(_CORRUPT_MAX[0], _CORRUPT_MAX[1] * n):
+            raise TrackingFormatError(f"{d}: {nc} of {n} samples hold impossible values (inf, |position| > "
+                                      f"{_POS_LIMIT:g} or |quaternion component| > {_QUAT_LIMIT:g}), "
+                                      f"{_line_list(dev.lines[corrupt])}; not a usable recording", path=rec.path)
+        usable = dev.valid & ~corrupt & np.isfinite(dev.pos).all(-1) & np.isfinite(dev.quat).all(-1)
+        late = _time_outliers(t, usable)
+        for kind, mask in (("corrupt", corrupt), ("outlier", late)):
+            if mask.any():
+                key = (kind, dev.lines[mask].tobytes())
+                notes.setdefault(key, ([], dev.lines[mask], t, mask))[0].append(d)
+        drop[d] = corrupt | late
+    for (kind, _), (devs, lines, t, mask) in notes.items():
+        who = ", ".join(devs)
+        if kind == "corrupt":
+            warnings.append(f"{who}: {len(lines)} sample(s) with impossible values (inf, |position| > "
+                            f"{_POS_LIMIT:g} or |quaternion component| > {_QUAT_LIMIT:g}) dropped and interpolated "
+                            f"({_line_list(lines)})")
+        else:
+            rest = t[~mask & np.isfinite(t)]
+            span = f"; the other samples span {rest.min():.6g}-{rest.max():.6g} s" if len(rest) else ""
+            warnings.append(f"{who}: {len(lines)} sample(s) with a time far outside the recording dropped "
+                            f"({_line_list(lines)}: t = {', '.join(f'{v:.6g}' for v in t[mask][:3])} s{span})")
+    return drop
+
+
+def _meta_number(rec: RawRecording, key: str) -> float | None:
+    """A number from our writers' metadata header (TrackingFormatError naming it when it is not one)."""
+    v = rec.meta.get(key)
+    if not v:
+        return None
+    try:
+        return float(v)
+    except ValueError:
+        raise TrackingFormatError(f"{key}={v[:40]!r} in the '# mmd-tracking:' header is not a number",
+                                  path=rec.path) from None
+
+
+_DETECT_MAX = 36_000  # samples per device the detectors look at (10 min at 60 Hz): longer files are thinned
+
+
+def _for_detection(cleaned: dict[str, _Clean]) -> dict[str, _Clean]:
+    """Every k-th sample of long recordings for the convention / offset detectors (their statistics do not
+    need an hour of samples, and their temporaries would dominate memory); short ones unchanged."""
+    step = -(-max(len(cl.t) for cl in cleaned.values()) // _DETECT_MAX)
+    if step <= 1:
+        return cleaned
+    return {d: _Clean(cl.t[::step].copy(), cl.pos[::step].copy(), cl.quat[::step].copy(), cl.lines[::step].copy())
+            for d, cl in cleaned.items()}  # copies: views would keep the full arrays alive
+
+
+def _time_origin(rec: RawRecording, drop: dict[str, np.ndarray]) -> float:
+    firsts = []
+    for d in DEVICES:
+        t = rec.devices[d].times[~drop[d]]
+        t = t[np.isfinite(t)]
+        if len(t):
+            firsts.append(float(t.min()))
+    return min(firsts) if firsts else 0.0
+
+
+def _check_span(path: str, cleaned: dict[str, _Clean], time_units: str, how: str) -> None:
+    """Bounds before anything is allocated by time: a plausible sample rate and at most MAX_DURATION_S."""
+    hint = (f"are the times really in {time_units} ({how})? pass time_units= (mmd_convert --time-units)"
+            if time_units != "frames" else f"is the frame rate right ({how})? pass frame_rate=")
+    first = min(float(cleaned[d].t[0]) for d in DEVICES)
+    last = max(float(cleaned[d].t[-1]) for d in DEVICES)
+    check_duration(last - first, "the recording", error=TrackingFormatError, hint=hint, path=path)
+    ch = cleaned["head"]
+    steps = np.diff(ch.t)
+    med = float(np.median(steps)) if len(steps) else 0.0
+    if med > 0:
+        try:
+            check_rate(1.0 / med, f"the head's median sample interval of {med:.6g} s", error=TrackingFormatError,
+                       path=path)
+        except TrackingFormatError as e:
+            raise TrackingFormatError(f"{str(e).split(': ', 1)[1]}; {hint}", path=path) from None
+
+
+def _check_units(rec: RawRecording, cleaned: dict[str, _Clean], units: str, how: str, scale: float,
+                 warnings: list[str]) -> None:
+    """Positions in the wrong units give a giant or a doll: the hands are about 0.55 m from the head of a
+    person holding controllers. Far off (beyond 0.05-5 m) with another unit fitting is an error naming the
+    fix; merely unusual (outside 0.15-1.5 m) is a warning. Scene matrices only ever warn."""
+    ch = cleaned["head"]
+    hands = [np.linalg.norm(_nearest(cleaned[d].t, cleaned[d].pos, ch.t) - ch.pos, axis=-1) for d in ("left", "right")]
+    d = float(np.median(np.concatenate(hands))) * scale
+    if not d > 0 or 0.15 <= d <= 1.5:
+        return
+    best = min(UNITS, key=lambda u: abs(math.log(d / scale * UNITS[u] / 0.55)))
+    msg = (f"with units {units!r} ({how}) the hands are a median {d:.3g} m from the head (a person holding "
+           "controllers: about 0.55 m)")
+    fix = f"; the positions look like {best}: pass units='{best}' (mmd_convert --units {best})" if best != units else ""
+    if (d > 5.0 or d < 0.05) and fix and rec.fmt != "matrices":
+        raise TrackingFormatError(msg + fix, path=rec.path)
+    warnings.append(msg + (fix or "; check the recording"))
+
+
+def _drop_spikes(path: str, name: str, cl: _Clean, scale: float, warnings: list[str]) -> _Clean:
+    """Single samples that jump more than 1 m away and straight back (faster than 20 m/s both ways): a
+    glitch, not a movement. Dropped (interpolated) with a warning naming the lines."""
+    if len(cl.t) < 3:
+        return cl
+    p = cl.pos * scale
+    a = np.linalg.norm(p[1:-1] - p[:-2], axis=-1)
+    b = np.linalg.norm(p[2:] - p[1:-1], axis=-1)
+    c = np.linalg.norm(p[2:] - p[:-2], axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        fast = (a / (cl.t[1:-1] - cl.t[:-2]) > 20.0) & (b / (cl.t[2:] - cl.t[1:-1]) > 20.0)
+    spike = (a > 1.0) & (b > 1.0) & (c < 0.25 * np.minimum(a, b)) & fast
+    if not spike.any():
+        return cl
+    keep = np.ones(len(cl.t), dtype=bool)
+    keep[1:-1] = ~spike
+    warnings.append(f"{name}: {int(spike.sum())} sample(s) jump more than 1 m away and straight back (a glitch); "
+                    f"dropped and interpolated ({_line_list(cl.lines[~keep])})")
+    return _Clean(cl.t[keep], cl.pos[keep], cl.quat[keep], cl.lines[keep])
+
+
 def _nearest(t_src: np.ndarray, vals: np.ndarray, t_query: np.ndarray) -> np.ndarray:
     i = np.clip(np.searchsorted(t_src, t_query), 1, len(t_src) - 1)
     left_closer = (t_query - t_src[i - 1]) < (t_src[i] - t_query)
@@ -350,7 +559,7 @@ def _nearest(t_src: np.ndarray, vals: np.ndarray, t_query: np.ndarray) -> np.nda
 def _detect_time_units(rec: RawRecording, requested: str) -> tuple[str, str]:
     if requested != "auto":
         return requested, "given"
-    if rec.meta.get("time_units"):
+    if rec.meta.get("time_units") in tuple(TIME_UNITS) + ("frames",):
         return rec.meta["time_units"], "file header"
     if rec.time_units:
         return rec.time_units, f"{rec.fmt} format / column name {rec.time_key!r}" if rec.time_key else rec.fmt
@@ -379,128 +588,85 @@ def _detect_units(hp: np.ndarray, lp: np.ndarray | None, rp: np.ndarray | None) 
     return "m", "assumed"
 
 
-def _moving_average(x: np.ndarray, w: int) -> np.ndarray:
-    if w <= 1:
-        return x
-    k = np.ones(w) / w
-    flat = x.reshape(len(x), -1)
-    pad = np.pad(flat, ((w // 2, w - 1 - w // 2), (0, 0)), mode="edge")
-    out = np.stack([np.convolve(pad[:, j], k, mode="valid") for j in range(flat.shape[1])], axis=1)
-    return out.reshape(x.shape)
-
-
-def _pivot_forward(t: np.ndarray, hp: np.ndarray, hR: np.ndarray, up: int) -> np.ndarray | None:
-    """Per-frame horizontal facing direction from the HMD turning about the neck, or None if unclear.
-
-    The eyes sit in front of the neck, so (high-passed) p_hmd = R_hmd @ o with o forward of the pivot;
-    solving for o by least squares and rotating it back to the world gives where the face points.
-    """
-    if len(t) < 30:
-        return None
-    dt = float(np.median(np.diff(t)))
-    w = max(3, int(round(0.6 / max(dt, 1e-6))))
-    if len(t) < 3 * w:
-        return None
-    dp = hp - _moving_average(hp, w)
-    dR = hR - _moving_average(hR, w)
-    a = dR.reshape(-1, 3)
-    b = dp.reshape(-1)
-    o, *_ = np.linalg.lstsq(a, b, rcond=0.05)
-    resid = np.sum((a @ o - b) ** 2)
-    total = np.sum(b ** 2)
-    if not (0.02 < np.linalg.norm(o) < 0.4) or total <= 0 or resid > 0.9 * total:
-        return None
-    f = hR @ o
-    f[:, up] = 0.0
-    if np.median(np.linalg.norm(f, axis=-1)) < 0.02:
-        return None
-    return f
-
-
-def _detect_convention(c_head: _Clean, c_left: _Clean, c_right: _Clean, scale: float,
-                       default: str) -> tuple[str, str, bool]:
-    """(convention, how, confident) from the head/hands samples (file axes, scaled to metres)."""
-    hp = c_head.pos * scale
-    hR = quat_to_matrix(c_head.quat)
-    lp = _nearest(c_left.t, c_left.pos, c_head.t) * scale
-    rp = _nearest(c_right.t, c_right.pos, c_head.t) * scale
-    scores = {}
-    for a in (1, 2):
-        r = max(abs(float(np.mean(hR[:, a, k]))) for k in range(3))
-        b = float(np.mean(np.clip((hp[:, a] - 0.5 * (lp[:, a] + rp[:, a])) / 0.3, -1.0, 1.0)))
-        med, sd = float(np.median(hp[:, a])), float(np.std(hp[:, a]))
-        e = 1.0 if 0.5 <= med <= 2.3 and sd < 0.25 else 0.0
-        scores[a] = r + b + e + (0.25 if a == 1 else 0.0)
-    up = max(scores, key=lambda a: scores[a])
-    margin = abs(scores[1] - scores[2])
-    up_name = "Y" if up == 1 else "Z"
-    how = [f"up={up_name} (score Y {scores[1]:.2f} / Z {scores[2]:.2f})"]
-    confident = margin > 0.5
-    s = lp - rp
-    s[:, up] = 0.0
-
-    def chirality(f: np.ndarray) -> float:
-        # > 0 when the left device is on the left of the facing direction in a right-handed frame
-        denom = float(np.sum(np.linalg.norm(f, axis=-1) * np.linalg.norm(s, axis=-1)))
-        return float(np.sum(np.cross(f, s)[:, up])) / denom if denom > 0 else 0.0
-
-    f_hands = 0.5 * (lp + rp) - hp
-    f_hands[:, up] = 0.0
-    c_hands = chirality(f_hands)
-    f_pivot = _pivot_forward(c_head.t, hp, hR, up)
-    c_pivot = chirality(f_pivot) if f_pivot is not None else None
-    cues = f"hands in front {c_hands:+.2f}" + (f", HMD pivot {c_pivot:+.2f}" if c_pivot is not None else "")
-    chir = c_hands if c_pivot is None else 0.5 * (c_hands + c_pivot)
-    conflict = c_pivot is not None and min(abs(c_hands), abs(c_pivot)) > 0.25 and c_hands * c_pivot < 0
-    if abs(chir) < 0.25 or conflict:
-        handed = None
-        how.append(f"handedness unclear ({cues})")
-        confident = False
+def _auto_offsets(rec: RawRecording, cleaned: dict[str, _Clean], convention: str, scale: float,
+                  info: dict[str, Any], warnings: list[str]) -> Offsets:
+    """offsets="auto": the file header, joint vs device poses, a calibration T-pose, device names,
+    head-to-hand geometry, in that order (detect.choose_offsets); the choice goes into ``info``."""
+    c, k = convention_basis(convention)
+    ch = cleaned["head"]
+    mats = {}
+    for d in DEVICES:
+        cl = cleaned[d]
+        q = cl.quat if d == "head" else _nearest(cl.t, cl.quat, ch.t)
+        p = cl.pos if d == "head" else _nearest(cl.t, cl.pos, ch.t)
+        m = np.zeros((len(ch.t), 4, 4))
+        m[:, :3, :3] = c @ quat_to_matrix(q) @ k
+        m[:, :3, 3] = (p * scale) @ c.T
+        m[:, 3, 3] = 1.0
+        mats[d] = m
+    rate = float(1.0 / np.median(np.diff(ch.t))) if len(ch.t) > 1 else 60.0
+    header = rec.meta.get("offsets") if rec.meta.get("offsets") in OFFSET_PRESETS else None
+    presets = {name: tuple(getattr(offset_preset(name), d) for d in DEVICES) for name in ("none", "quest", "index")}
+    choice = detect.choose_offsets(mats["head"], mats["left"], mats["right"], rate, presets, header=header,
+                                   hint=detect.name_hint(rec.path, rec.fmt))
+    if choice.value == "tpose":
+        raw = Tracking(times=ch.t - ch.t[0], fps=rate, source=rec.path, **mats)
+        off = calibrate_from_tpose(raw, int(choice.frame), rest_layout=detect.REST_SPARSE)
+        warnings.extend(off.notes)
+        info["tpose_t"] = float(ch.t[int(choice.frame)])
     else:
-        handed = "right" if chir > 0 else "left"
-        how.append(f"{handed}-handed ({cues})")
-    if up == 2:
-        if handed == "left":
-            how.append("Z-up left-handed is not supported; assumed blender")
-            confident = False
-        return "blender", ", ".join(how), confident
-    if handed is None:
-        conv = default if default in ("openxr", "unity") else "openxr"
-        how.append(f"format default {conv}")
-        return conv, ", ".join(how), False
-    return ("openxr" if handed == "right" else "unity"), ", ".join(how), confident
+        off = offset_preset(choice.value)
+    info.update({"offsets_how": choice.how, "offsets_confidence": choice.confidence,
+                 "offsets_matrices": off.to_dict()})
+    if choice.confidence < 0.7:
+        warnings.append(f"device offsets guessed as {off.name!r} with low confidence {choice.confidence:.2f} "
+                        f"({choice.how}); pass offsets= (none, quest, index) to be sure")
+    return off
+
+
+_CHUNK = 1 << 12  # samples per step of the joint conversion and the resampling (bounds the temporaries)
+
+
+def _joint_track(cl: _Clean, c: np.ndarray, k: np.ndarray, scale: float, offset: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Joint positions (n, 3) and wxyz quaternions (n, 4) in the Blender world of one device's samples."""
+    n = len(cl.t)
+    p, q = np.empty((n, 3)), np.empty((n, 4))
+    for a in range(0, n, _CHUNK):
+        b = min(n, a + _CHUNK)
+        m = np.zeros((b - a, 4, 4))
+        m[:, :3, :3] = c @ quat_to_matrix(cl.quat[a:b]) @ k
+        m[:, :3, 3] = (cl.pos[a:b] * scale) @ c.T
+        m[:, 3, 3] = 1.0
+        m = m @ offset
+        p[a:b], q[a:b] = m[:, :3, 3], matrix_to_quat(m[:, :3, :3])
+    return p, q
 
 
 def _assemble(path: str, cleaned: dict[str, _Clean], convention: str, scale: float, offsets: Offsets,
               fps: float | None, max_gap_s: float, warnings: list[str], info: dict[str, Any],
-              file_t0: float = 0.0) -> Tracking:
-    """Convert to Blender/joint poses, report gaps, resample on a common uniform grid."""
-    c, k = convention_basis(convention)
-    joint: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-    for d in DEVICES:
-        cl = cleaned[d]
-        r = c @ quat_to_matrix(cl.quat) @ k
-        m = np.zeros((len(cl.t), 4, 4))
-        m[:, :3, :3] = r
-        m[:, :3, 3] = (cl.pos * scale) @ c.T
-        m[:, 3, 3] = 1.0
-        m = m @ getattr(offsets, d)
-        joint[d] = (cl.t, m[:, :3, 3], matrix_to_quat(m[:, :3, :3]))
-    t0 = max(joint[d][0][0] for d in DEVICES)
-    t1 = min(joint[d][0][-1] for d in DEVICES)
+              file_t0: float = 0.0, consume: bool = False) -> Tracking:
+    """Convert to Blender/joint poses, report gaps, resample on a common uniform grid.
+
+    One device at a time and in chunks of ``_CHUNK`` samples, so that besides the cleaned samples and the
+    result only a chunk's temporaries are alive (hour-long files); ``consume`` also empties ``cleaned``
+    device by device as each is done (the caller has no further use for it)."""
+    times = {d: cleaned[d].t for d in DEVICES}
+    t0 = max(times[d][0] for d in DEVICES)
+    t1 = min(times[d][-1] for d in DEVICES)
     if t1 <= t0:
         raise TrackingFormatError(path=path, message="the three devices are never tracked at the same time "
-                      f"(head {joint['head'][0][0]:.3f}-{joint['head'][0][-1]:.3f} s, "
-                      f"left {joint['left'][0][0]:.3f}-{joint['left'][0][-1]:.3f} s, "
-                      f"right {joint['right'][0][0]:.3f}-{joint['right'][0][-1]:.3f} s)")
+                      f"(head {times['head'][0]:.3f}-{times['head'][-1]:.3f} s, "
+                      f"left {times['left'][0]:.3f}-{times['left'][-1]:.3f} s, "
+                      f"right {times['right'][0]:.3f}-{times['right'][-1]:.3f} s)")
     if fps is None:
-        dts = np.concatenate([np.diff(joint[d][0]) for d in DEVICES])
+        dts = np.concatenate([np.diff(times[d]) for d in DEVICES])
         fps = float(1.0 / np.median(dts))
         fps = float(round(fps)) if abs(fps - round(fps)) < 0.01 * fps else fps  # 89.97 -> 90
-    first = min(joint[d][0][0] for d in DEVICES)
-    last = max(joint[d][0][-1] for d in DEVICES)
+    first = min(times[d][0] for d in DEVICES)
+    last = max(times[d][-1] for d in DEVICES)
     for d in DEVICES:
-        t = joint[d][0]
+        t = times[d]
         late, early = t[0] - first, last - t[-1]
         gaps = np.nonzero(np.diff(t) > max_gap_s)[0]
         for n, g in enumerate(gaps):
@@ -508,8 +674,10 @@ def _assemble(path: str, cleaned: dict[str, _Clean], convention: str, scale: flo
                 warnings.append(f"{d}: ... and {len(gaps) - 10} more gaps longer than {max_gap_s:g} s")
                 break
             a, b = t[g], t[g + 1]
+            la, lb = int(cleaned[d].lines[g]), int(cleaned[d].lines[g + 1])
             warnings.append(f"{d}: no valid tracking for {b - a:.3f} s between t={a - t0:.3f} s and "
-                            f"t={b - t0:.3f} s (file time {a + file_t0:.3f}-{b + file_t0:.3f} s); interpolated")
+                            f"t={b - t0:.3f} s (file time {a + file_t0:.3f}-{b + file_t0:.3f} s, between lines "
+                            f"{min(la, lb)} and {max(la, lb)}); interpolated")
         if late > max_gap_s:
             warnings.append(f"{d}: no valid tracking during the first {late:.3f} s of the file (until file time "
                             f"{t[0] + file_t0:.3f} s); the result starts there")
@@ -519,13 +687,21 @@ def _assemble(path: str, cleaned: dict[str, _Clean], convention: str, scale: flo
     grid = t0 + output_times(0.0, t1 - t0, fps, tol=_GRID_TOL_FRAMES / fps)
     if len(grid) < 2:
         raise TrackingFormatError(path=path, message=f"fewer than 2 frames at {fps:g} fps in the {t1 - t0:.4f} s where all devices are tracked")
+    c, k = convention_basis(convention)
     mats = {}
     for d in DEVICES:
-        t, p, q = joint[d]
-        qq, pp = sample_tracks(t, grid, q, p)
-        mats[d] = _to_matrix(pp, qq)
+        cl = cleaned[d]
+        p, q = _joint_track(cl, c, k, scale, getattr(offsets, d))
+        out = np.empty((len(grid), 4, 4))
+        for a in range(0, len(grid), _CHUNK):
+            qq, pp = sample_tracks(cl.t, grid[a:a + _CHUNK], q, p)
+            out[a:a + _CHUNK] = _to_matrix(pp, qq)
+        mats[d] = out
+        del p, q, cl
+        if consume:
+            cleaned[d] = None  # type: ignore[assignment]
     info.update({"convention": convention, "scale": scale, "offsets": offsets.name, "time_origin_s": float(t0),
-                 "source_rate_hz": float(1.0 / np.median(np.diff(joint["head"][0])))})
+                 "source_rate_hz": float(1.0 / np.median(np.diff(times["head"])))})
     return Tracking(times=grid - t0, fps=float(fps), source=path, warnings=warnings, info=info, **mats)
 
 
@@ -542,7 +718,8 @@ def _sniff_format(path: Path) -> str:
     if ext == ".bvh":
         return "bvh"
     try:
-        head = path.read_bytes()[:256].decode("utf-8", "ignore").lstrip()
+        with open(path, "rb") as f:
+            head = f.read(256).decode("utf-8", "ignore").lstrip("\ufeff \t\r\n")
     except OSError:
         return "csv"
     if head.upper().startswith("HIERARCHY"):
@@ -576,24 +753,28 @@ def _from_raw(rec: RawRecording, *, convention: str, units: str, time_units: str
     path = rec.path
     warnings = list(rec.warnings)
     info: dict[str, Any] = {"format": rec.fmt}
+    if fps is not None:
+        check_rate(fps, "fps", error=OptionError)
     tu, how = _detect_time_units(rec, time_units)
     if tu == "frames":
-        rate = frame_rate or (float(rec.meta["frame_rate"]) if rec.meta.get("frame_rate") else None)
+        rate = frame_rate or _meta_number(rec, "frame_rate")
         if rate is None:
             rate = fps or 60.0
             warnings.append(f"time is given in frames ({how}); assumed {rate:g} frames per second "
                             "(pass frame_rate=)")
-        tscale = 1.0 / rate
+        tscale = 1.0 / check_rate(rate, "frame_rate", error=OptionError)
     elif tu in TIME_UNITS:
         tscale = TIME_UNITS[tu]
     else:
         raise OptionError(f"time_units must be one of {tuple(TIME_UNITS) + ('frames', 'auto')}, got {tu!r}")
     info["time_units"], info["time_units_how"] = tu, how
+    drop = _screen_samples(rec, tscale, warnings)  # corrupt values, outlier timestamps (named by line)
+    origin = _time_origin(rec, drop)
     # scene objects may legitimately hold still; a logger repeating a pose exactly has lost tracking
-    firsts = [float(np.nanmin(rec.devices[d].times)) for d in DEVICES if np.isfinite(rec.devices[d].times).any()]
-    origin = min(firsts) if firsts else 0.0
     cleaned = {d: _clean_device(path, d, rec.devices[d], tscale, warnings, logger=rec.fmt != "matrices",
-                                origin=origin) for d in DEVICES}
+                                origin=origin, drop=drop[d]) for d in DEVICES}
+    _check_span(path, cleaned, tu, how)
+    rec = replace(rec, devices={})  # only cleaned copies are used from here: a long file's raw samples go
     if units == "auto":
         if rec.meta.get("units") in UNITS:
             units, how = rec.meta["units"], "file header"
@@ -607,23 +788,39 @@ def _from_raw(rec: RawRecording, *, convention: str, units: str, time_units: str
         raise OptionError(f"units must be one of {tuple(UNITS)} or 'auto', got {units!r}")
     info["units"], info["units_how"] = units, how
     scale = UNITS[units]
+    _check_units(rec, cleaned, units, how, scale, warnings)
+    cleaned = {d: _drop_spikes(path, d, cl, scale, warnings) for d, cl in cleaned.items()}
     if convention == "auto":
         if rec.meta.get("convention") in CONVENTIONS:
             convention, how = rec.meta["convention"], "file header"
         else:
-            convention, how, confident = _detect_convention(cleaned["head"], cleaned["left"], cleaned["right"],
-                                                            scale, rec.default_convention)
-            if not confident:
-                warnings.append(f"coordinate convention guessed as {convention!r} with low confidence ({how}); "
-                                "pass convention= to be sure")
+            det = _for_detection(cleaned)
+            ch = det["head"]
+            guess = detect.detect_convention(ch.t, ch.pos * scale, ch.quat,
+                                             _nearest(det["left"].t, det["left"].pos, ch.t) * scale,
+                                             _nearest(det["right"].t, det["right"].pos, ch.t) * scale,
+                                             rec.default_convention, convention_basis)
+            convention, how = guess.value, guess.how
+            info["convention_confidence"] = guess.confidence
+            if guess.confidence < 0.7:
+                warnings.append(f"coordinate convention guessed as {convention!r} with low confidence "
+                                f"{guess.confidence:.2f} ({how}); pass convention= to be sure")
     else:
         how = "given"
     info["convention_how"] = how
-    off = _as_offsets(offsets)
+    if isinstance(offsets, str) and offsets == "auto":
+        off = _auto_offsets(rec, _for_detection(cleaned), convention, scale, info, warnings)
+    else:
+        off = _as_offsets(offsets)
+        info["offsets_how"] = "given"
     if rec.meta.get("offsets") and rec.meta["offsets"] != off.name:
         warnings.append(f"the file says its poses were written with offsets {rec.meta['offsets']!r}, "
                         f"read with {off.name!r}")
-    tr = _assemble(path, cleaned, convention, scale, off, fps, max_gap_s, warnings, info, origin * tscale)
+    tr = _assemble(path, cleaned, convention, scale, off, fps, max_gap_s, warnings, info, origin * tscale,
+                   consume=True)  # nothing below uses `cleaned`: its memory goes device by device
+    if "tpose_t" in tr.info:  # the calibration T-pose as a frame of the result
+        k = int(round((tr.info.pop("tpose_t") - tr.info["time_origin_s"]) * tr.fps))
+        tr.info["tpose_frame"] = min(max(k, 0), tr.num_frames - 1)
     tr.info["time_origin_s"] += origin * tscale  # file time of the first frame
     return tr
 
@@ -636,16 +833,18 @@ def load_tracking(path: str | Path, *, fmt: str = "auto", convention: str = "aut
 
     fmt: auto/csv/tsv/csv_long/jsonl/jsonl_openvr/bvh; convention: auto/blender/openxr/unity/blender_xr;
     units: auto/m/cm/mm; time_units: auto/s/ms/us/ns/frames (frames count at ``frame_rate``, default
-    ``fps``); offsets: preset name (none/quest/index), ``Offsets`` or its dict; mapping: explicit CSV
+    ``fps``); offsets: preset name (none/quest/index), ``Offsets`` or its dict, or "auto" (detected: see
+    model/tracking/detect.py; the choice, how and how sure are in ``info["offsets"]``, ``["offsets_how"]``,
+    ``["offsets_confidence"]``, the matrices in ``["offsets_matrices"]``); mapping: explicit CSV
     columns ({"time": col, "head.pos.x": col, ..., "right.rot.w": col} or for the long layout
     {"device": col, "pos.x": col, ..., "device.head": "HMD"}), names or 0-based indices; quat_order:
     for JSON arrays, "xyzw" (default) or "wxyz". Gaps longer than ``max_gap_s`` are reported in
     ``warnings``. Raises TrackingFormatError (one line, naming file/line/field) for unreadable files.
     """
     path = str(path)
-    rec = _read_raw(path, fmt, mapping, quat_order)
-    return _from_raw(rec, convention=convention, units=units, time_units=time_units, offsets=offsets,
-                     fps=fps, max_gap_s=max_gap_s, frame_rate=frame_rate)
+    # the raw recording is passed on, not kept here: _from_raw lets it go once the samples are cleaned
+    return _from_raw(_read_raw(path, fmt, mapping, quat_order), convention=convention, units=units,
+                     time_units=time_units, offsets=offsets, fps=fps, max_gap_s=max_gap_s, frame_rate=frame_rate)
 
 
 def tracking_from_matrices(times: Sequence[float] | np.ndarray, head: np.ndarray, left: np.ndarray,

@@ -18,10 +18,13 @@ from ..mocap.io import load_motion
 from .recording import write_device_recording
 
 
-def joint_transforms(path: str | Path) -> np.ndarray:
-    """(N, 3, 4, 4) head / left wrist / right wrist world transforms at 60 fps."""
+def joint_transforms(path: str | Path, scale: float = 1.0) -> np.ndarray:
+    """(N, 3, 4, 4) head / left wrist / right wrist world transforms at 60 fps; ``scale`` makes the
+    performer that much taller or shorter (the SMPL skeleton and the whole take scaled about the origin,
+    which is on the floor: the ground truth is then ``Motion(local_rot, scale * trans, scale=scale)``)."""
     motion = load_motion(path, fps=60.0)
     pos, rot = motion.global_joints()
+    pos = pos * scale
     idx = list(skeleton.SPARSE_JOINTS)
     m = np.tile(np.eye(4), (motion.num_frames, 3, 1, 1))
     m[:, :, :3, :3] = rot[:, idx].double().numpy()
@@ -36,8 +39,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate", type=float, default=72.0, help="device sample rate in Hz")
     ap.add_argument("--convention", default="unity")
     ap.add_argument("--offsets", default="quest")
+    ap.add_argument("--scale", type=float, default=1.0, help="performer size relative to the take (0.88: shorter)")
     args = ap.parse_args(argv)
-    m = joint_transforms(args.take)
+    m = joint_transforms(args.take, args.scale)
     write_device_recording(m[:, 0], m[:, 1], m[:, 2], args.out, "csv", convention=args.convention,
                            rate_hz=args.rate, offsets=args.offsets, metadata=False)
     print(f"wrote {args.out} ({len(m)} frames at 60 fps -> {args.rate:g} Hz, {args.convention}, {args.offsets} offsets)")

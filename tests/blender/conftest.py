@@ -33,7 +33,7 @@ def addon():
     bpy = pytest.importorskip("bpy")
     import mmd_blender
 
-    if not hasattr(bpy.types.Scene, "mmd"):
+    if not hasattr(bpy.types.Scene, "vr_mocap"):
         mmd_blender.register()
     torch.set_num_threads(1)
     return mmd_blender

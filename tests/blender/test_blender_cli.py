@@ -40,7 +40,7 @@ def test_one_minute_recording_converts_headless_and_bad_files_are_skipped(addon,
     bpy.ops.wm.open_mainfile(filepath=str(out / "minute.blend"))
     arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")
     curves = anim.action_fcurves(arm)
-    assert arm.animation_data.action.name == "minute" and len(curves) == 91
+    assert arm.animation_data.action.name == "minute" and len(curves) == 98  # 22 quaternions, pelvis + root location, root turn
     assert all(len(c.keyframe_points) == 3601 for c in curves)
     assert len([o for o in bpy.data.objects if o.type == "EMPTY"]) == 3
 

@@ -29,8 +29,8 @@ def test_import_tracking_file(scene, tmp_path, convention):
     path = tmp_path / "quest_take.csv"
     joints = write_recording(path, motion)
     scene.frame_current = 3
-    assert bpy.ops.mmd.import_tracking(filepath=str(path), convention=convention, offsets="QUEST") == {"FINISHED"}
-    coll = scene.mmd.take
+    assert bpy.ops.vrmocap.import_tracking(filepath=str(path), convention=convention, offsets="QUEST") == {"FINISHED"}
+    coll = scene.vr_mocap.take
     assert coll.name == "MMD input quest_take" and takes.frame_start_of(coll) == 3
     take = takes.load(coll)
     assert take.fps == 60.0 and abs(take.num_frames - 180) <= 1 and take.offsets["name"] == "quest"
@@ -51,9 +51,9 @@ def test_import_tracking_options_reach_the_loader(scene, tmp_path):
     path = tmp_path / "cm.tsv"
     joints = write_recording(path, motion, fmt="tsv", convention="openxr", units="cm", offsets="none",
                              time_units="ms", metadata=False)
-    assert bpy.ops.mmd.import_tracking(filepath=str(path), convention="OPENXR", units="CM", time_units="MS",
+    assert bpy.ops.vrmocap.import_tracking(filepath=str(path), convention="OPENXR", units="CM", time_units="MS",
                                        offsets="NONE") == {"FINISHED"}
-    take = takes.load(scene.mmd.take)
+    take = takes.load(scene.vr_mocap.take)
     n = min(take.num_frames, 90)
     assert np.abs(take.joints[:n, :, :3, 3] - joints[:n, :, :3, 3]).max() < 2e-3
 
@@ -68,7 +68,7 @@ def test_bad_tracking_file_is_one_line(scene, tmp_path, content, expect):
     path.write_text(content)
     before = len(bpy.data.collections)
     with pytest.raises(RuntimeError) as err:
-        bpy.ops.mmd.import_tracking(filepath=str(path))
+        bpy.ops.vrmocap.import_tracking(filepath=str(path))
     msg = str(err.value).strip()
     assert msg.startswith("Error:") and "broken.csv" in msg and "\n" not in msg and "Traceback" not in msg
     assert expect.lower() in msg.lower()
@@ -77,7 +77,7 @@ def test_bad_tracking_file_is_one_line(scene, tmp_path, content, expect):
 
 def test_missing_file_is_one_line(scene, tmp_path):
     with pytest.raises(RuntimeError) as err:
-        bpy.ops.mmd.import_tracking(filepath=str(tmp_path / "nope.csv"))
+        bpy.ops.vrmocap.import_tracking(filepath=str(tmp_path / "nope.csv"))
     msg = str(err.value).strip()
     assert "nope.csv" in msg and "\n" not in msg
 
@@ -108,8 +108,8 @@ def test_import_from_scene_objects(scene):
     motion = synthetic_motion(n=31, fps=30.0)
     joints = joint_transforms(motion)
     objs = animated_empties(scene, joints, 30.0)
-    assert bpy.ops.mmd.import_objects(head=objs[0].name, left=objs[1].name, right=objs[2].name) == {"FINISHED"}
-    take = takes.load(scene.mmd.take)
+    assert bpy.ops.vrmocap.import_objects(head=objs[0].name, left=objs[1].name, right=objs[2].name) == {"FINISHED"}
+    take = takes.load(scene.vr_mocap.take)
     assert take.fps == 60.0 and take.num_frames == 61  # 1 s sampled at the model rate with sub-frames
     assert np.allclose(take.joints[::2, :, :3, 3], joints[:, :, :3, 3], atol=1e-4)
     assert scene.frame_current == 1  # sampling restored the frame
@@ -117,11 +117,11 @@ def test_import_from_scene_objects(scene):
 
 def test_import_from_objects_needs_three_objects(scene):
     with pytest.raises(RuntimeError, match="pick the head object"):
-        bpy.ops.mmd.import_objects(head="Nothing", left="", right="")
+        bpy.ops.vrmocap.import_objects(head="Nothing", left="", right="")
     bpy.data.objects.new("Head", None)
     bpy.context.scene.collection.objects.link(bpy.data.objects["Head"])
     with pytest.raises(RuntimeError, match="pick the left object"):
-        bpy.ops.mmd.import_objects(head="Head", left="", right="")
+        bpy.ops.vrmocap.import_objects(head="Head", left="", right="")
 
 
 def test_calibrate_from_tpose(scene, tmp_path):
@@ -139,12 +139,12 @@ def test_calibrate_from_tpose(scene, tmp_path):
     path = tmp_path / "tpose.csv"
     joints = write_recording(path, motion)
     # imported without offsets: the empties sit on the devices, not the joints
-    assert bpy.ops.mmd.import_tracking(filepath=str(path), convention="UNITY", offsets="NONE") == {"FINISHED"}
-    before = takes.load(scene.mmd.take)
+    assert bpy.ops.vrmocap.import_tracking(filepath=str(path), convention="UNITY", offsets="NONE") == {"FINISHED"}
+    before = takes.load(scene.vr_mocap.take)
     assert np.abs(before.joints[10, :, :3, 3] - joints[10, :, :3, 3]).max() > 0.03
     scene.frame_current = 1 + 10
-    assert bpy.ops.mmd.calibrate_tpose() == {"FINISHED"}
-    after = takes.load(scene.mmd.take)
+    assert bpy.ops.vrmocap.calibrate_tpose() == {"FINISHED"}
+    after = takes.load(scene.vr_mocap.take)
     assert after.offsets["name"] == "tpose@10"
     assert np.abs(after.joints[10, :, :3, 3] - joints[10, :, :3, 3]).max() < 0.01
     assert np.abs(after.joints[100, :, :3, 3] - joints[100, :, :3, 3]).max() < 0.02
@@ -154,9 +154,9 @@ def test_calibrate_ground_truth_take_is_refused(scene):
     from mmd_blender import pipeline, takes
 
     take = pipeline.take_from_motion(synthetic_motion(n=30), "gt", "gt.npz")
-    scene.mmd.take = takes.add_take(scene, take)
+    scene.vr_mocap.take = takes.add_take(scene, take)
     with pytest.raises(RuntimeError, match="no device poses"):
-        bpy.ops.mmd.calibrate_tpose(frame=1)
+        bpy.ops.vrmocap.calibrate_tpose(frame=1)
 
 
 def test_import_amass_ground_truth(scene, tmp_path):
@@ -167,8 +167,8 @@ def test_import_amass_ground_truth(scene, tmp_path):
     motion = synthetic_motion(n=120, fps=120.0)
     path = tmp_path / "gt_take.npz"
     amass.write_amass(path, Motion(motion.local_rot.float(), motion.trans.float(), 120.0))
-    assert bpy.ops.mmd.import_amass(filepath=str(path), show_ground_truth=True) == {"FINISHED"}
-    take = takes.load(scene.mmd.take)
+    assert bpy.ops.vrmocap.import_amass(filepath=str(path), show_ground_truth=True) == {"FINISHED"}
+    take = takes.load(scene.vr_mocap.take)
     assert take.kind == "ground_truth" and take.fps == 60.0 and take.num_frames == 60
     gt = [o for o in bpy.data.objects if o.type == "ARMATURE"]
     assert len(gt) == 1 and gt[0].animation_data.action.name == "gt_take ground truth"
@@ -178,7 +178,7 @@ def test_bad_amass_file_is_one_line(scene, tmp_path):
     path = tmp_path / "bad.npz"
     np.savez(path, something=np.zeros(3))
     with pytest.raises(RuntimeError) as err:
-        bpy.ops.mmd.import_amass(filepath=str(path))
+        bpy.ops.vrmocap.import_amass(filepath=str(path))
     msg = str(err.value).strip()
     assert "bad.npz" in msg and "\n" not in msg
 
@@ -191,8 +191,8 @@ def test_bundled_sample_imports_onto_its_ground_truth(scene):
     sample, gt_file = ROOT / "assets" / "sample_vr_recording.csv", ROOT / "assets" / "sample_take.bvh"
     if not (sample.is_file() and gt_file.is_file()):
         pytest.skip("bundled sample not present")
-    assert bpy.ops.mmd.import_tracking(filepath=str(sample), convention="UNITY", offsets="QUEST") == {"FINISHED"}
-    take = takes.load(scene.mmd.take)
+    assert bpy.ops.vrmocap.import_tracking(filepath=str(sample), convention="UNITY", offsets="QUEST") == {"FINISHED"}
+    take = takes.load(scene.vr_mocap.take)
     gt = pipeline.load_motion_take(gt_file)
     n = min(take.num_frames, gt.num_frames)
     assert n > 400

@@ -21,7 +21,7 @@ def add_ground_truth_take(scene, n: int = 200):
 
     take = pipeline.take_from_motion(synthetic_motion(n=n), "walk", "/data/walk.npz")
     coll = takes.add_take(scene, take)
-    scene.mmd.take = coll
+    scene.vr_mocap.take = coll
     return coll
 
 
@@ -30,18 +30,19 @@ def datablock_counts() -> dict[str, int]:
 
 
 def keys_of(action) -> np.ndarray:
-    from mmd_blender import anim
+    from mmd_blender import anim, rig
 
     obj = next(o for o in bpy.data.objects if o.animation_data and o.animation_data.action == action)
+    names = rig.bone_names(obj)
     return np.concatenate([anim.read_channels(anim.action_fcurves(obj), f'pose.bones["{n}"].rotation_quaternion', 4)[1]
-                           for n in ("pelvis", "left_wrist")], axis=1)
+                           for n in (names[0], names[20])], axis=1)  # pelvis, left wrist
 
 
 def test_operators_registered(addon):
     for name in ALL_OPERATORS:
-        assert getattr(bpy.ops.mmd, name).idname() == f"MMD_OT_{name}"
+        assert getattr(bpy.ops.vrmocap, name).idname() == f"VRMOCAP_OT_{name}"
     for name in ALL_OPERATORS:
-        cls = getattr(bpy.types, f"MMD_OT_{name}")
+        cls = getattr(bpy.types, f"VRMOCAP_OT_{name}")
         if name not in ("install_torch", "check_torch"):
             assert {"REGISTER", "UNDO"} <= set(cls.bl_options), name
 
@@ -65,14 +66,17 @@ def test_run_twice_keeps_both_results(scene, tiny_model):
     add_ground_truth_take(scene)
     scene.frame_current = 10
     before = datablock_counts()
-    assert bpy.ops.mmd.run(steps=2, seed=0) == {"FINISHED"}
+    assert bpy.ops.vrmocap.run(steps=2, seed=0) == {"FINISHED"}
     first = bpy.data.actions["walk"]
     first_keys = keys_of(first)
     first_obj = bpy.context.view_layer.objects.active
     assert first_obj.type == "ARMATURE" and first_obj.animation_data.action == first
     assert first_obj.users_collection[0].name.startswith("MMD walk")
     assert scene.frame_end >= 10 + 199
-    assert bpy.ops.mmd.run(steps=2, seed=1) == {"FINISHED"}
+    # nothing selected: a second Run makes a second armature (with its rig selected it would add an action)
+    first_obj.select_set(False)
+    bpy.context.view_layer.objects.active = None
+    assert bpy.ops.vrmocap.run(steps=2, seed=1) == {"FINISHED"}
     second_obj = bpy.context.view_layer.objects.active
     assert second_obj != first_obj and second_obj.animation_data.action.name == "walk.001"
     assert first_obj.animation_data.action == first and np.array_equal(keys_of(first), first_keys)
@@ -98,11 +102,11 @@ def test_run_options_from_panel_and_operator(scene, tiny_model, monkeypatch):
         return real(take, rec, **kw)
 
     monkeypatch.setattr(pipeline, "reconstruct", spy)
-    scene.mmd.steps, scene.mmd.seed, scene.mmd.overlap, scene.mmd.device = 3, 7, 4, "CPU"
-    assert bpy.ops.mmd.run() == {"FINISHED"}
+    scene.vr_mocap.steps, scene.vr_mocap.seed, scene.vr_mocap.overlap, scene.vr_mocap.device = 3, 7, 4, "CPU"
+    assert bpy.ops.vrmocap.run() == {"FINISHED"}
     assert (seen["steps"], seen["seed"], seen["overlap"]) == (3, 7, 4)
     assert tiny_model.calls[-1][1].lower() == "cpu"
-    assert bpy.ops.mmd.run(steps=0, overlap=-1, seed=2) == {"FINISHED"}  # operator values win; 0/-1 = defaults
+    assert bpy.ops.vrmocap.run(steps=0, overlap=-1, seed=2) == {"FINISHED"}  # operator values win; 0/-1 = defaults
     assert (seen["steps"], seen["seed"], seen["overlap"]) == (None, 2, None)
 
 
@@ -127,7 +131,7 @@ def test_cancel_leaves_no_half_written_action(scene, tiny_model, monkeypatch):
 
     monkeypatch.setattr(tiny_model, "run", run)
     before = datablock_counts()
-    assert bpy.ops.mmd.run(steps=2) == {"CANCELLED"}
+    assert bpy.ops.vrmocap.run(steps=2) == {"CANCELLED"}
     assert stopped["by"] == "Cancelled"
     assert datablock_counts() == before
 
@@ -143,13 +147,13 @@ def test_failure_while_writing_removes_partial_result(scene, tiny_model, monkeyp
 
     monkeypatch.setattr(rig, "add_proxy_mesh", broken_mesh)
     with pytest.raises(RuntimeError, match="disk full"):
-        bpy.ops.mmd.run()
+        bpy.ops.vrmocap.run()
     assert datablock_counts() == before
 
 
 def test_run_without_take_is_one_clear_error(scene, tiny_model):
     with pytest.raises(RuntimeError) as err:
-        bpy.ops.mmd.run()
+        bpy.ops.vrmocap.run()
     msg = str(err.value).strip()
     assert "no tracking take" in msg and "\n" not in msg and "Traceback" not in msg
 
@@ -169,11 +173,11 @@ def test_missing_torch_is_reported_by_every_operator(scene, monkeypatch, tmp_pat
 
     monkeypatch.setattr(deps, "require_torch", no_torch)
     calls = {
-        "run": lambda: bpy.ops.mmd.run(),
-        "import_tracking": lambda: bpy.ops.mmd.import_tracking(filepath=str(bad)),
-        "import_amass": lambda: bpy.ops.mmd.import_amass(filepath=str(npz)),
-        "calibrate_tpose": lambda: bpy.ops.mmd.calibrate_tpose(frame=1),
-        "import_objects": lambda: bpy.ops.mmd.import_objects(head=coll.objects[0].name, left=coll.objects[1].name,
+        "run": lambda: bpy.ops.vrmocap.run(),
+        "import_tracking": lambda: bpy.ops.vrmocap.import_tracking(filepath=str(bad)),
+        "import_amass": lambda: bpy.ops.vrmocap.import_amass(filepath=str(npz)),
+        "calibrate_tpose": lambda: bpy.ops.vrmocap.calibrate_tpose(frame=1),
+        "import_objects": lambda: bpy.ops.vrmocap.import_objects(head=coll.objects[0].name, left=coll.objects[1].name,
                                                              right=coll.objects[2].name),
     }
     for name, call in calls.items():
@@ -190,7 +194,7 @@ def test_device_that_is_not_there_is_reported(scene, tiny_model, monkeypatch):
     add_ground_truth_take(scene, n=40)
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     with pytest.raises(RuntimeError, match="not available here"):
-        bpy.ops.mmd.run(device="CUDA")
+        bpy.ops.vrmocap.run(device="CUDA")
 
 
 def test_pip_command_construction(addon, tmp_path):
@@ -268,13 +272,13 @@ def _modal_harness(scene, job, take):
     """The interactive Run MMD operator's modal logic, driven by hand (timers never fire headless)."""
     from types import SimpleNamespace
 
-    from mmd_blender.ops_run import MMD_OT_run
+    from mmd_blender.ops_run import VRMOCAP_OT_run
 
     class Harness:
-        modal = MMD_OT_run.modal
-        _end = MMD_OT_run._end
-        _finish = MMD_OT_run._finish
-        _status = staticmethod(MMD_OT_run._status)
+        modal = VRMOCAP_OT_run.modal
+        _end = VRMOCAP_OT_run._end
+        _finish = VRMOCAP_OT_run._finish
+        _status = staticmethod(VRMOCAP_OT_run._status)
 
         def report(self, kind, msg):
             self.reports.append((set(kind), msg))
@@ -302,7 +306,7 @@ def test_modal_progress_and_escape(scene, tiny_model, press_esc):
             progress(done, total)
             gate.wait(5)  # hold the worker until the test has looked at the progress
 
-        return pipeline.reconstruct(take, tiny_model, steps=1, progress=slow, cancel=cancel)
+        return pipeline.run_take(take, tiny_model, steps=1, progress=slow, cancel=cancel)
 
     job = jobs.Job(work).start()
     h, ctx, wm, ws = _modal_harness(scene, job, take)

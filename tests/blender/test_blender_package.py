@@ -23,7 +23,7 @@ res["install"] = sorted(bpy.ops.extensions.package_install_files(filepath=zip_pa
                                                                  enable_on_install=True))
 name = "bl_ext.user_default.mmd_blender"
 res["enabled"] = name in bpy.context.preferences.addons
-res["operators"] = sorted(n for n in dir(bpy.ops.mmd))
+res["operators"] = sorted(n for n in dir(bpy.ops.vrmocap))
 prefs = bpy.context.preferences.addons[name].preferences
 res["prefs_device"] = prefs.device
 ext = sys.modules[name]
@@ -47,8 +47,8 @@ local[:, 0] = torch.tensor([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
 motion = Motion(local, torch.zeros(90, 3), 60.0)
 takes = import_module(name + ".takes")
 take = pipeline.take_from_motion(motion, "synthetic", "synthetic.npz")
-bpy.context.scene.mmd.take = takes.add_take(bpy.context.scene, take)
-res["run"] = sorted(bpy.ops.mmd.run(steps=1))
+bpy.context.scene.vr_mocap.take = takes.add_take(bpy.context.scene, take)
+res["run"] = sorted(bpy.ops.vrmocap.run(steps=1))
 res["actions"] = sorted(a.name for a in bpy.data.actions)
 cli = import_module(name + ".cli")
 res["cli_missing_file"] = cli.main(["/nonexistent/take.csv", "-o", out_path, "--quiet"])
@@ -140,7 +140,7 @@ errors = {}
 for op, kw in (("run", {}), ("import_tracking", {"filepath": out_path + "/x.csv"}),
                ("import_amass", {"filepath": out_path + "/x.npz"})):
     try:
-        getattr(bpy.ops.mmd, op)(**kw)
+        getattr(bpy.ops.vrmocap, op)(**kw)
         errors[op] = "no error"
     except RuntimeError as ex:
         errors[op] = str(ex)

@@ -20,17 +20,19 @@ bpy = pytest.importorskip("bpy")
 
 def bone_heads(obj, frame: int) -> np.ndarray:
     """World positions of the 22 SMPL bone heads at a scene frame, through the evaluated depsgraph."""
+    from mmd_blender import rig
+
     sc = bpy.context.scene
     sc.frame_set(frame)
     dg = bpy.context.evaluated_depsgraph_get()
     ev = obj.evaluated_get(dg)
-    return np.array([list(ev.matrix_world @ ev.pose.bones[n].head) for n in skeleton.JOINT_NAMES])
+    return np.array([list(ev.matrix_world @ ev.pose.bones[n].head) for n in rig.bone_names(obj)])
 
 
 def test_rest_pose_is_smpl_turned_to_z_up(scene):
     from mmd_blender import rig
 
-    obj = rig.create_armature(scene, "rest")
+    obj = rig.create_armature(scene, "rest", **rig.SMPL_RIG)
     rest = skeleton.rest_joints("male", dtype=torch.float64).numpy()
     heads = np.array([list(obj.data.bones[n].head_local) for n in skeleton.JOINT_NAMES])
     assert np.allclose(heads, rest @ Y_UP_TO_Z_UP.T, atol=1e-6)
@@ -73,10 +75,10 @@ def test_keys_written_in_bulk_as_quaternions(scene):
                                  proxy_mesh=False)
     curves = anim.action_fcurves(obj)
     paths = {(c.data_path, c.array_index) for c in curves}
-    assert len(curves) == 22 * 4 + 3
-    assert ('pose.bones["pelvis"].location', 2) in paths
+    assert len(curves) == 22 * 4 + 3 + 3 + 4  # the SMPL bones, the pelvis location, the root's location and turn
+    assert ('pose.bones["pelvis"].location', 2) in paths and ('pose.bones["root"].location', 1) in paths
     assert all(len(c.keyframe_points) == 30 for c in curves)
-    frames, q = anim.read_channels(curves, 'pose.bones["left_knee"].rotation_quaternion', 4)
+    frames, q = anim.read_channels(curves, 'pose.bones["shin.L"].rotation_quaternion', 4)
     assert np.allclose(frames, np.arange(1, 31))
     assert np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-5)
     assert (np.sum(q[1:] * q[:-1], axis=1) > 0).all()  # sign-continuous for interpolation

@@ -66,7 +66,7 @@ def attribute_colours(body, name: str = "mmd_error") -> np.ndarray:
 def benchmark(gt_file):
     from mmd_blender import ghost
 
-    assert bpy.ops.mmd.benchmark(filepath=str(gt_file)) == {"FINISHED"}
+    assert bpy.ops.vrmocap.benchmark(filepath=str(gt_file)) == {"FINISHED"}
     recon = bpy.context.view_layer.objects.active
     return recon, ghost.ghost_of(recon)
 
@@ -88,7 +88,7 @@ def test_benchmark_colours_equal_the_colour_map_of_independent_errors(scene, tin
     errors = independent_errors(tiny_model, gt_file)
     weights = vertex_group_weights(body)
     lo, hi = 10.0, float(np.ceil(errors.max()))  # an untrained model: errors of a metre, spread over the map
-    scene.mmd.heatmap_min, scene.mmd.heatmap_max = lo, hi
+    scene.vr_mocap.heatmap_min, scene.vr_mocap.heatmap_max = lo, hi
     for k in (0, 17, 71):
         scene.frame_set(1 + k)  # the take starts at frame 1 at 60 fps: scene frame 1 + k is model frame k
         e = errors[k]
@@ -101,12 +101,12 @@ def test_benchmark_colours_equal_the_colour_map_of_independent_errors(scene, tin
         assert np.abs(bones - np.round(colormap.apply(e, lo, hi) * 255) / 255).max() < 1e-6  # theme colours are 8 bit
         props = np.array([recon.pose.bones[n]["mmd_error_cm"] for n in heatmap.model.skeleton.JOINT_NAMES])
         assert np.allclose(props, e, atol=1e-3)  # animated custom properties (float32 keys)
-    scene.mmd.heatmap_colormap = "INFERNO"  # settings recolour at once
+    scene.vr_mocap.heatmap_colormap = "INFERNO"  # settings recolour at once
     want = colormap.srgb_to_linear(colormap.apply(weights @ errors[71] / weights.sum(1), lo, hi, "inferno"))
     assert np.abs(attribute_colours(body)[:, :3] - want).max() < 1e-5
-    scene.mmd.heatmap_bones = False
+    scene.vr_mocap.heatmap_bones = False
     assert recon.pose.bones["head"].color.palette == "DEFAULT"
-    scene.mmd.ghost_wire = True  # wire ghost: wire in the viewport, a Wireframe modifier in renders
+    scene.vr_mocap.ghost_wire = True  # wire ghost: wire in the viewport, a Wireframe modifier in renders
     assert gt_body.display_type == "WIRE" and gt_body.modifiers["MMD ghost wire"].show_render
     assert gt.data.display_type == "WIRE"
 
@@ -164,7 +164,7 @@ def test_panel_metrics_equal_model_evaluate(scene, tiny_model, gt_file):
     stored = heatmap.metrics_of(recon)
     assert stored == evaluate.result_json(expected)  # the very numbers model.eval.evaluate computes
     log: list = []
-    panels.MMD_PT_heatmap.draw(SimpleNamespace(layout=_Layout(log)), bpy.context)
+    panels.VRMOCAP_PT_heatmap.draw(SimpleNamespace(layout=_Layout(log)), bpy.context)
     labels = [t for kind, t in log if kind == "label"]
     for label, value in panels.metric_rows(expected):
         i = labels.index(label)
@@ -175,7 +175,7 @@ def test_panel_metrics_equal_model_evaluate(scene, tiny_model, gt_file):
     assert f"{summary['worst_joints'][0]['joint']}: {summary['worst_joints'][0]['mean_cm']:.2f} cm" in labels
     assert any(t.startswith("Worst frame: ") for t in labels)
     ops = [t for kind, t in log if kind == "operator"]
-    assert {"mmd.jump_worst_frame", "mmd.export_errors", "mmd.export_summary"} <= set(ops)
+    assert {"vrmocap.jump_worst_frame", "vrmocap.export_errors", "vrmocap.export_summary"} <= set(ops)
     props = [t for kind, t in log if kind == "prop"]
     assert [f"legend_{k}" for k in range(8)] == [p for p in props if p.startswith("legend_")]
 
@@ -186,11 +186,11 @@ def test_jump_to_worst_frame_and_exports(scene, tiny_model, gt_file, tmp_path):
     recon, _gt = benchmark(gt_file)
     errors, fps, _start = heatmap.errors_of(recon)
     worst = int(np.argmax(errors.mean(axis=1)))
-    assert bpy.ops.mmd.jump_worst_frame() == {"FINISHED"}
+    assert bpy.ops.vrmocap.jump_worst_frame() == {"FINISHED"}
     assert scene.frame_current == 1 + worst
     csv_path, json_path = tmp_path / "e.csv", tmp_path / "s.json"
-    assert bpy.ops.mmd.export_errors(filepath=str(csv_path)) == {"FINISHED"}
-    assert bpy.ops.mmd.export_summary(filepath=str(json_path)) == {"FINISHED"}
+    assert bpy.ops.vrmocap.export_errors(filepath=str(csv_path)) == {"FINISHED"}
+    assert bpy.ops.vrmocap.export_summary(filepath=str(json_path)) == {"FINISHED"}
     assert np.allclose(hm.read_errors_csv(csv_path), errors, atol=1e-6)
     d = json.loads(json_path.read_text())
     assert d["metrics"] == heatmap.metrics_of(recon) and d["summary"]["worst_frame"] == worst
@@ -204,16 +204,16 @@ def test_import_ground_truth_scores_an_existing_result(scene, tiny_model, gt_fil
     take = pipeline.load_motion_take(gt_file)
     take.ground_truth = None  # as if the take came from elsewhere
     scene.frame_current = 11
-    scene.mmd.take = takes.add_take(scene, take)
-    assert bpy.ops.mmd.run() == {"FINISHED"}
+    scene.vr_mocap.take = takes.add_take(scene, take)
+    assert bpy.ops.vrmocap.run() == {"FINISHED"}
     recon = bpy.context.view_layer.objects.active
-    assert bpy.ops.mmd.import_ground_truth(filepath=str(gt_file)) == {"FINISHED"}
+    assert bpy.ops.vrmocap.import_ground_truth(filepath=str(gt_file)) == {"FINISHED"}
     gt = ghost.ghost_of(recon)
     assert gt is not None and rig.stored_motion(gt)[1] == 11.0 == heatmap.errors_of(recon)[2]
     stored, _start = rig.stored_motion(recon)
     expected = evaluate.evaluate_motion(stored, pipeline.load_ground_truth(gt_file))
     assert heatmap.metrics_of(recon) == evaluate.result_json(expected)
-    assert bpy.ops.mmd.compare() == {"FINISHED"}  # scoring again gives the same
+    assert bpy.ops.vrmocap.compare() == {"FINISHED"}  # scoring again gives the same
 
 
 @pytest.mark.slow
@@ -317,14 +317,14 @@ def test_panels_draw_without_a_heatmap_and_legend_follows_the_map(scene):
     from mmd_blender import panels
     from model.eval import colormap
     log: list = []
-    for panel in (panels.MMD_PT_main, panels.MMD_PT_heatmap):
+    for panel in (panels.VRMOCAP_PT_main, panels.VRMOCAP_PT_heatmap):
         panel.draw(SimpleNamespace(layout=_Layout(log)), bpy.context)
-    assert ("operator", "mmd.benchmark") in log and ("operator", "mmd.import_ground_truth") in log
+    assert ("operator", "vrmocap.benchmark") in log and ("operator", "vrmocap.import_ground_truth") in log
     assert any(kind == "label" and t.startswith("No heatmap yet") for kind, t in log)
-    scene.mmd.heatmap_colormap = "INFERNO"
+    scene.vr_mocap.heatmap_colormap = "INFERNO"
     for k in (0, 7):
         want = colormap.apply((k + 0.5) / 8, 0.0, 1.0, "inferno")
-        assert np.allclose(getattr(scene.mmd, f"legend_{k}")[:], want, atol=1e-6)
-    scene.mmd.legend_3 = (1.0, 0.0, 0.0)  # display only: edits are ignored
-    assert np.allclose(scene.mmd.legend_3[:], colormap.apply(3.5 / 8, 0.0, 1.0, "inferno"), atol=1e-6)
+        assert np.allclose(getattr(scene.vr_mocap, f"legend_{k}")[:], want, atol=1e-6)
+    scene.vr_mocap.legend_3 = (1.0, 0.0, 0.0)  # display only: edits are ignored
+    assert np.allclose(scene.vr_mocap.legend_3[:], colormap.apply(3.5 / 8, 0.0, 1.0, "inferno"), atol=1e-6)
     assert panels.legend_labels(0.0, 15.0)[:2] == ("0", "15 cm")

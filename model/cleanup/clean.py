@@ -1,0 +1,489 @@
+"""Post-processing of a reconstructed Motion: keep the tracked head and hands, plant the feet.
+
+``clean_motion(motion, targets)`` returns a new Motion (the input is not changed: keep it as the raw
+result) after, in this order:
+
+1. **Head**: the root is moved so the head joint sits exactly on the tracked head joint, and the head
+   bone takes the tracked orientation (a local rotation of the neck's child only).
+2. **Hands**: two-bone IK on each arm (shoulder -> elbow -> wrist, the elbow staying in the plane the
+   model put it in) puts the wrist on the tracked wrist; the hand takes the tracked orientation. A
+   target beyond reach leaves the arm straight, pointing at it.
+3. **Feet** (``feet=True``): contacts are found per foot from the predicted foot joint's speed
+   (smoothed over 0.1 s: < 0.6 m/s to enter, > 0.9 m/s to leave) and height (its sole within 8 cm of
+   the floor), kept if they last 0.15 s; gaps under 0.1 s are closed. During a contact the ankle and
+   the toe-base joint are pinned where the foot was on average (median), at most 3 cm above the floor
+   and never below it; two-bone IK on the leg (hip -> knee -> ankle, knee in the model's plane) reaches
+   the ankle, the ankle turns to reach the toe. The pin blends in over the 0.1 s before a contact and
+   out over the 0.1 s after it. Out of contact the feet are only kept out of the floor.
+
+The floor is world z = ``floor`` (see calibrate.py). A foot joint's height above the floor with the
+foot flat is ``FLOOR_CLEARANCE`` (ankle 0.11 m, toe base 0.025 m, measured on the Bandai takes
+retargeted to SMPL) times the motion's skeleton scale; ``sole_height`` = the lower of the two over their
+clearances is what "the foot's height above the floor" means in the reports.
+
+Everything runs on numpy float64 (the Motion's tensors are converted at the ends).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..body import skeleton
+from ..body.motion import Motion
+from ..errors import OptionError
+from ..geom.rotations_np import rotation_between
+
+__all__ = ["CleanupOptions", "CleanupReport", "clean_motion", "cleanup_metrics", "sole_height", "foot_contacts", "fk_np",
+           "FLOOR_CLEARANCE", "FEET", "ARMS", "LEGS"]
+
+# (ankle, toe base) joints of the left and right foot; (shoulder, elbow, wrist) / (hip, knee, ankle) chains
+FEET = ((7, 10), (8, 11))
+ARMS = ((16, 18, 20), (17, 19, 21))
+LEGS = ((1, 4, 7), (2, 5, 8))
+FLOOR_CLEARANCE = {7: 0.11, 8: 0.11, 10: 0.025, 11: 0.025}  # m above the floor with the foot flat (scale 1)
+
+
+@dataclass
+class CleanupOptions:
+    """What ``clean_motion`` does (every default is the add-on's and the CLI's)."""
+
+    pin_head: bool = True        # head joint position and orientation = tracked
+    pin_hands: bool = True       # arm IK to the tracked wrists, hand orientation = tracked
+    feet: bool = True            # foot contacts, locking, floor
+    floor: float = 0.0           # world z of the floor
+    enter_speed: float = 0.6     # m/s: a foot slower than this (smoothed) may start a contact ...
+    leave_speed: float = 0.9     # m/s: ... and ends it when faster than this
+    max_height: float = 0.08     # m: sole height above the floor a contact allows
+    min_contact_s: float = 0.15
+    close_gap_s: float = 0.1
+    blend_s: float = 0.1         # pin blend-in / blend-out time
+    lift_max: float = 0.03       # m: a pinned foot sits at most this far above the floor
+    wander: float = 0.08         # m (times the skeleton scale): a contact is cut where the predicted foot
+                                 # strays further than this from where it was pinned
+
+    def __post_init__(self) -> None:
+        for name in ("enter_speed", "leave_speed", "max_height", "min_contact_s", "blend_s"):
+            if getattr(self, name) <= 0:
+                raise OptionError(f"cleanup {name} must be positive, got {getattr(self, name)}")
+        if self.leave_speed < self.enter_speed:
+            raise OptionError("cleanup leave_speed must be at least enter_speed")
+
+
+@dataclass
+class CleanupReport:
+    """What was done: per-foot contact masks (N,) and pin weights (N,) in [0, 1], IK residuals (m)."""
+
+    contacts: np.ndarray = field(default_factory=lambda: np.zeros((2, 0), dtype=bool))
+    weights: np.ndarray = field(default_factory=lambda: np.zeros((2, 0)))
+    hand_residual: np.ndarray = field(default_factory=lambda: np.zeros((2, 0)))
+    foot_residual: np.ndarray = field(default_factory=lambda: np.zeros((2, 0)))
+    notes: list[str] = field(default_factory=list)
+
+
+# --------------------------------------------------------------------------------------------------
+# kinematics
+
+def _rest(motion: Motion) -> np.ndarray:
+    return motion.rest_joints(torch.float64).numpy()
+
+
+def _offsets(rest: np.ndarray) -> np.ndarray:
+    off = rest - rest[[0] + list(skeleton.PARENTS[1:])]
+    off[0] = rest[0]
+    return off
+
+
+def fk_np(local: np.ndarray, trans: np.ndarray, rest: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """skeleton.forward_kinematics in numpy: (N, 22, 3, 3), (N, 3), (22, 3) -> positions, global rotations."""
+    off = _offsets(rest)
+    n = local.shape[0]
+    g = np.empty_like(local)
+    p = np.empty((n, skeleton.NUM_JOINTS, 3))
+    g[:, 0] = local[:, 0]
+    p[:, 0] = rest[0] + trans
+    for j in range(1, skeleton.NUM_JOINTS):
+        q = skeleton.PARENTS[j]
+        g[:, j] = g[:, q] @ local[:, j]
+        p[:, j] = p[:, q] + g[:, q] @ off[j]
+    return p, g
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+
+
+def _two_bone(a: np.ndarray, b: np.ndarray, target: np.ndarray, l1: float, l2: float) -> tuple[np.ndarray, np.ndarray]:
+    """Joint positions (N, 3): root a, current middle b -> new middle and end for an end at ``target``
+    (clamped to the reach), the middle staying in the plane of (a, b, target)."""
+    d_vec = target - a
+    d = np.linalg.norm(d_vec, axis=-1)
+    d = np.clip(d, abs(l1 - l2) + 1e-6, l1 + l2 - 1e-6)
+    u = _unit(d_vec)
+    side = b - a
+    v = side - np.sum(side * u, axis=-1, keepdims=True) * u
+    bad = np.linalg.norm(v, axis=-1) < 1e-6
+    if bad.any():  # straight limb: bend towards any perpendicular
+        ref = np.where(np.abs(u[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+        v[bad] = np.cross(u[bad], ref[bad])
+    v = _unit(v)
+    cos_a = (l1 ** 2 + d ** 2 - l2 ** 2) / (2 * l1 * d)
+    sin_a = np.sqrt(np.clip(1 - cos_a ** 2, 0, 1))
+    mid = a + l1 * (cos_a[:, None] * u + sin_a[:, None] * v)
+    end = a + d[:, None] * u
+    return mid, end
+
+
+def _slerp_dir(u: np.ndarray, v: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Unit directions a fraction t (N,) of the way from unit u to unit v (N, 3) along the great circle."""
+    cos = np.clip(np.sum(u * v, axis=-1), -1.0, 1.0)
+    ang = np.arccos(cos)
+    small = ang < 1e-6
+    s = np.where(small, 1.0, np.sin(ang))
+    a = np.where(small, 1.0 - t, np.sin((1.0 - t) * ang) / s)
+    b = np.where(small, t, np.sin(t * ang) / s)
+    return _unit(a[:, None] * u + b[:, None] * v)
+
+
+def _reach_towards(pivot: np.ndarray, arm: np.ndarray, aim: np.ndarray, base: np.ndarray,
+                   reach: float) -> tuple[np.ndarray, np.ndarray]:
+    """Turn the vector ``arm`` (pivot -> point, length kept) towards ``aim - pivot`` just enough that the
+    point comes within ``reach`` of ``base`` (all (N, 3)); returns (new point, the turn fraction in [0, 1]).
+    Rows already within reach are unchanged; rows that cannot get there turn all the way."""
+    length = np.linalg.norm(arm, axis=-1, keepdims=True)
+    u, v = _unit(arm), _unit(aim - pivot)
+    lo, hi = np.zeros(len(arm)), np.ones(len(arm))
+    need = np.linalg.norm(pivot + arm - base, axis=-1) > reach
+    if not need.any():
+        return pivot + arm, lo
+    hi[~need] = 0.0
+    for _ in range(24):  # bisection on the turn fraction
+        mid = 0.5 * (lo + hi)
+        ok = np.linalg.norm(pivot + length * _slerp_dir(u, v, mid) - base, axis=-1) <= reach
+        hi = np.where(ok, mid, hi)
+        lo = np.where(ok, lo, mid)
+    t = np.where(need, hi, 0.0)
+    return pivot + length * _slerp_dir(u, v, t), t
+
+
+_CHEST = 9  # spine3
+
+
+def _axis_angle(axis: np.ndarray, ang: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) rotations by ``ang`` (N,) radians about unit ``axis`` (N, 3) (Rodrigues)."""
+    k = np.zeros(axis.shape[:-1] + (3, 3))
+    k[..., 0, 1], k[..., 0, 2], k[..., 1, 2] = -axis[..., 2], axis[..., 1], -axis[..., 0]
+    k[..., 1, 0], k[..., 2, 0], k[..., 2, 1] = axis[..., 2], -axis[..., 1], axis[..., 0]
+    s, c = np.sin(ang)[..., None, None], np.cos(ang)[..., None, None]
+    return np.eye(3) + s * k + (1 - c) * (k @ k)
+
+
+def _twist_chest(local: np.ndarray, trans: np.ndarray, rest: np.ndarray, targets: np.ndarray, fps: float,
+                 max_deg: float = 35.0) -> bool:
+    """Where a wrist is out of reach even for a shoulder turned straight at it, twist the chest about its
+    own up axis (which leaves the neck and head nearly in place) by the smallest angle up to ``max_deg``
+    that brings both wrists within reach, eased in and out over 0.2 s. Returns whether anything moved."""
+    pos, glob = fk_np(local, trans, rest)
+    off = _offsets(rest)
+    axis = _unit(glob[:, _CHEST] @ np.array([0.0, 1.0, 0.0]))
+    grid = np.radians(np.linspace(-max_deg, max_deg, 57))
+    best = np.zeros(len(local))
+    need = np.zeros(len(local), dtype=bool)
+    deficit = np.zeros((len(grid), len(local)))
+    for (shoulder, elbow, wrist), k in zip(ARMS, (1, 2)):
+        collar = skeleton.PARENTS[shoulder]
+        span = float(np.linalg.norm(off[shoulder]) + np.linalg.norm(off[elbow]) + np.linalg.norm(off[wrist])) - 2e-4
+        rel = pos[:, collar] - pos[:, _CHEST]
+        for i, a in enumerate(grid):
+            c = pos[:, _CHEST] + (_axis_angle(axis, np.full(len(local), a)) @ rel[..., None])[..., 0]
+            deficit[i] = np.maximum(deficit[i], np.linalg.norm(targets[:, k, :3, 3] - c, axis=-1) - span)
+    i0 = len(grid) // 2
+    need = deficit[i0] > 0
+    if not need.any():
+        return False
+    ok = deficit <= 0
+    cost = np.where(ok, np.abs(grid)[:, None], np.inf)
+    pick = np.where(ok.any(axis=0), cost.argmin(axis=0), deficit.argmin(axis=0))
+    best = np.where(need, grid[pick], 0.0)
+    win = max(1, int(round(0.2 * fps)))
+    held = np.array([best[max(0, i - win):i + win + 1][np.abs(best[max(0, i - win):i + win + 1]).argmax()]
+                     for i in range(len(best))])
+    eased = _gauss(held, 0.05 * fps)
+    ang = np.where(np.abs(eased) >= np.abs(best), eased, best)
+    g = _axis_angle(axis, ang) @ glob[:, _CHEST]
+    local[:, _CHEST] = np.swapaxes(glob[:, skeleton.PARENTS[_CHEST]], -1, -2) @ g
+    return True
+
+
+def _solve_chain(local: np.ndarray, glob: np.ndarray, pos: np.ndarray, chain: tuple[int, int, int],
+                 target: np.ndarray, rest: np.ndarray, frames: np.ndarray | None = None) -> np.ndarray:
+    """Rotate the chain's first two joints (in place in ``local``) so its end reaches ``target`` (N, 3)
+    where ``frames`` (bool mask, default all). Returns the end's residual distance (N,)."""
+    j0, j1, j2 = chain
+    sel = np.ones(len(local), dtype=bool) if frames is None else frames
+    if not sel.any():
+        return np.zeros(len(local))
+    off = _offsets(rest)
+    l1, l2 = float(np.linalg.norm(off[j1])), float(np.linalg.norm(off[j2]))
+    a, b, c = pos[sel, j0], pos[sel, j1], pos[sel, j2]
+    mid, end = _two_bone(a, b, target[sel], l1, l2)
+    parent = glob[sel, skeleton.PARENTS[j0]]
+    g0 = glob[sel, j0]
+    g0n = rotation_between(b - a, mid - a) @ g0
+    g1 = g0n @ local[sel, j1]
+    g1n = rotation_between(g1 @ off[j2], end - mid) @ g1
+    local[sel, j0] = np.swapaxes(parent, -1, -2) @ g0n
+    local[sel, j1] = np.swapaxes(g0n, -1, -2) @ g1n
+    res = np.zeros(len(local))
+    res[sel] = np.linalg.norm(end - target[sel], axis=-1)
+    return res
+
+
+# --------------------------------------------------------------------------------------------------
+# feet
+
+def sole_height(pos: np.ndarray, scale: float = 1.0, floor: float = 0.0) -> np.ndarray:
+    """(N, 2) each foot's height above the floor (m): the lower of ankle and toe base over their flat-foot
+    clearance (FLOOR_CLEARANCE * scale)."""
+    out = np.empty(pos.shape[:-2] + (2,))
+    for k, (ankle, toe) in enumerate(FEET):
+        out[..., k] = np.minimum(pos[..., ankle, 2] - FLOOR_CLEARANCE[ankle] * scale,
+                                 pos[..., toe, 2] - FLOOR_CLEARANCE[toe] * scale) - floor
+    return out
+
+
+def _gauss(x: np.ndarray, sigma: float) -> np.ndarray:
+    if sigma <= 0 or len(x) < 2:
+        return x
+    r = max(1, int(3 * sigma))
+    k = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
+    k /= k.sum()
+    flat = x.reshape(len(x), -1)
+    pad = np.pad(flat, ((r, r), (0, 0)), mode="edge")
+    out = np.stack([np.convolve(pad[:, i], k, mode="valid") for i in range(flat.shape[1])], axis=1)
+    return out.reshape(x.shape)
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """[start, end] (inclusive) of each run of True."""
+    m = np.concatenate([[False], mask, [False]]).astype(np.int8)
+    d = np.diff(m)
+    return list(zip(np.nonzero(d == 1)[0], np.nonzero(d == -1)[0] - 1))
+
+
+def foot_contacts(pos: np.ndarray, fps: float, scale: float = 1.0,
+                  opts: CleanupOptions | None = None) -> np.ndarray:
+    """(2, N) contact masks of the left and right foot from joint positions (N, 22, 3) (see module doc)."""
+    opts = opts or CleanupOptions()
+    n = len(pos)
+    h = sole_height(pos, scale, opts.floor)
+    out = np.zeros((2, n), dtype=bool)
+    for k, (ankle, toe) in enumerate(FEET):
+        smooth = _gauss(pos[:, [ankle, toe]], 0.1 * fps / 2)
+        speed = np.linalg.norm(np.gradient(smooth, axis=0), axis=-1).max(axis=-1) * fps if n > 1 else np.zeros(n)
+        low = h[:, k] < opts.max_height
+        on = False
+        for t in range(n):  # hysteresis
+            on = (speed[t] < opts.leave_speed) if on else (speed[t] < opts.enter_speed)
+            out[k, t] = on and low[t]
+        gap = int(round(opts.close_gap_s * fps))
+        for a, b in _runs(~out[k]):
+            if 0 < a and b < n - 1 and b - a + 1 <= gap:
+                out[k, a:b + 1] = True
+        shortest = int(round(opts.min_contact_s * fps))
+        for a, b in _runs(out[k]):
+            if b - a + 1 < shortest:
+                out[k, a:b + 1] = False
+    return out
+
+
+def _split_contacts(contact: np.ndarray, foot: np.ndarray, radius: float, gap: int) -> np.ndarray:
+    """Contacts cut where the predicted foot (N, 3) wanders more than ``radius`` from where the contact
+    began (its horizontal distance from the contact's running median): a pin far from the prediction
+    would stretch the leg. A cut leaves ``2 * gap`` frames free for the blend to step over."""
+    out = contact.copy()
+    for a, b in _runs(contact):
+        start = a
+        t = a
+        while t <= b:
+            centre = np.median(foot[start:t + 1, :2], axis=0)
+            if np.linalg.norm(foot[t, :2] - centre) > radius and t - start > 2 * gap:
+                out[t:min(b, t + 2 * gap - 1) + 1] = False
+                start = t + 2 * gap
+                t = start
+                continue
+            t += 1
+    return out
+
+
+def _weights(contact: np.ndarray, ramp: int) -> np.ndarray:
+    """1 during contacts, linear ramps over ``ramp`` frames before and after, 0 elsewhere."""
+    n = len(contact)
+    w = contact.astype(np.float64)
+    if ramp <= 0:
+        return w
+    idx = np.nonzero(contact)[0]
+    if not len(idx):
+        return w
+    t = np.arange(n)
+    # distance (frames) to the nearest contact frame
+    pos = np.searchsorted(idx, t)
+    left = np.where(pos > 0, t - idx[np.clip(pos - 1, 0, len(idx) - 1)], n)
+    right = np.where(pos < len(idx), idx[np.clip(pos, 0, len(idx) - 1)] - t, n)
+    dist = np.minimum(left, right)
+    return np.clip(1.0 - dist / (ramp + 1.0), 0.0, 1.0)
+
+
+# --------------------------------------------------------------------------------------------------
+
+def clean_motion(motion: Motion, targets: np.ndarray | None = None, options: CleanupOptions | None = None
+                 ) -> tuple[Motion, CleanupReport]:
+    """The cleaned motion (a new Motion, same frames, rate, scale) and what was done.
+
+    ``targets``: (N, 3, 4, 4) tracked head / left wrist / right wrist joint transforms (world, metres,
+    SMPL joint orientations: the Take's joints), required for pinning the head and hands.
+    """
+    opts = options or CleanupOptions()
+    n = motion.num_frames
+    local = motion.local_rot.detach().cpu().double().numpy().copy()
+    trans = motion.trans.detach().cpu().double().numpy().copy()
+    rest = _rest(motion)
+    report = CleanupReport(contacts=np.zeros((2, n), dtype=bool), weights=np.zeros((2, n)),
+                           hand_residual=np.zeros((2, n)), foot_residual=np.zeros((2, n)))
+    pin = (opts.pin_head or opts.pin_hands) and targets is not None
+    if pin:
+        targets = np.asarray(targets, dtype=np.float64)
+        if targets.shape != (n, 3, 4, 4):
+            raise OptionError(f"cleanup targets must be ({n}, 3, 4, 4), got {targets.shape}")
+    if pin and opts.pin_head:
+        pos, glob = fk_np(local, trans, rest)
+        trans += targets[:, 0, :3, 3] - pos[:, skeleton.HEAD]
+        parent = glob[:, skeleton.PARENTS[skeleton.HEAD]]
+        local[:, skeleton.HEAD] = np.swapaxes(parent, -1, -2) @ targets[:, 0, :3, :3]
+    if pin and opts.pin_hands:
+        if _twist_chest(local, trans, rest, targets, motion.fps) and opts.pin_head:
+            pos, glob = fk_np(local, trans, rest)  # the twist moved the head a little: pin it again
+            trans += targets[:, 0, :3, 3] - pos[:, skeleton.HEAD]
+            local[:, skeleton.HEAD] = np.swapaxes(glob[:, skeleton.PARENTS[skeleton.HEAD]], -1, -2) @ targets[:, 0, :3, :3]
+        pos, glob = fk_np(local, trans, rest)
+        off = _offsets(rest)
+        for k, (shoulder, elbow, wrist) in enumerate(ARMS):
+            # a wrist beyond the arm's reach: the collar turns the shoulder towards it first (a shrug)
+            collar = skeleton.PARENTS[shoulder]
+            reach = float(np.linalg.norm(off[elbow]) + np.linalg.norm(off[wrist])) - 1e-4
+            target = targets[:, 1 + k, :3, 3]
+            new_sh, turned = _reach_towards(pos[:, collar], pos[:, shoulder] - pos[:, collar], target, target, reach)
+            if (turned > 0).any():
+                g = rotation_between(pos[:, shoulder] - pos[:, collar], new_sh - pos[:, collar]) @ glob[:, collar]
+                local[:, collar] = np.swapaxes(glob[:, skeleton.PARENTS[collar]], -1, -2) @ g
+        pos, glob = fk_np(local, trans, rest)
+        for k, chain in enumerate(ARMS):
+            report.hand_residual[k] = _solve_chain(local, glob, pos, chain, targets[:, 1 + k, :3, 3], rest)
+        pos, glob = fk_np(local, trans, rest)
+        for k, (_, elbow, wrist) in enumerate(ARMS):
+            local[:, wrist] = np.swapaxes(glob[:, elbow], -1, -2) @ targets[:, 1 + k, :3, :3]
+    if opts.feet and n > 1:
+        _plant_feet(local, trans, rest, motion.fps, float(motion.scale), opts, report)
+    out = Motion(torch.from_numpy(local).to(motion.local_rot.dtype), torch.from_numpy(trans).to(motion.trans.dtype),
+                 motion.fps, gender=motion.gender, betas=motion.betas, source=motion.source,
+                 meta={**motion.meta, "cleanup": True}, scale=motion.scale)
+    return out, report
+
+
+def _plant_feet(local: np.ndarray, trans: np.ndarray, rest: np.ndarray, fps: float, scale: float,
+                opts: CleanupOptions, report: CleanupReport) -> None:
+    pos, glob = fk_np(local, trans, rest)
+    contacts = foot_contacts(pos, fps, scale, opts)
+    ramp = int(round(opts.blend_s * fps))
+    off = _offsets(rest)
+    for k, ((ankle, toe), chain) in enumerate(zip(FEET, LEGS)):
+        floor_h = {j: opts.floor + FLOOR_CLEARANCE[j] * scale for j in (ankle, toe)}
+        free = {j: pos[:, j].copy() for j in (ankle, toe)}
+        lock = {j: free[j].copy() for j in (ankle, toe)}
+        contacts[k] = _split_contacts(contacts[k], free[toe], opts.wander * scale, ramp)
+        for a, b in _runs(contacts[k]):
+            for j in (ankle, toe):
+                p = np.median(free[j][a:b + 1], axis=0)
+                p[2] = np.clip(p[2], floor_h[j], floor_h[j] + opts.lift_max)
+                lock[j][max(0, a - ramp):b + ramp + 1] = p
+        w = _weights(contacts[k], ramp)[:, None]
+        tgt = {}
+        for j in (ankle, toe):
+            t = (1 - w) * free[j] + w * lock[j]
+            t[:, 2] = np.maximum(t[:, 2], floor_h[j])  # out of the floor, in contact or not
+            tgt[j] = t
+        # out of the leg's reach (the pelvis a little high): the heel lifts, the toe stays
+        hip = chain[0]
+        reach = float(np.linalg.norm(off[chain[1]]) + np.linalg.norm(off[chain[2]])) - 1e-4
+        arm = tgt[ankle] - tgt[toe]
+        _, need = _reach_towards(tgt[toe], arm, pos[:, hip], pos[:, hip], reach)
+        if (need > 0).any():  # lift slowly: the pelvis height jitters, a heel should not
+            win = max(1, int(round(0.2 * fps)))
+            held = np.array([need[max(0, i - win):i + win + 1].max() for i in range(len(need))])
+            lift = np.maximum(np.clip(_gauss(held, 0.05 * fps), 0.0, 1.0), need)
+            tgt[ankle] = tgt[toe] + np.linalg.norm(arm, axis=-1, keepdims=True) * _slerp_dir(
+                _unit(arm), _unit(pos[:, hip] - tgt[toe]), lift)
+        move = (w[:, 0] > 0) | (free[ankle][:, 2] < floor_h[ankle]) | (free[toe][:, 2] < floor_h[toe])
+        report.foot_residual[k] = _solve_chain(local, glob, pos, chain, tgt[ankle], rest, move)
+        # the ankle turns (swing, minimal rotation) so the toe base points at its target, and stays out
+        # of the floor whatever the distance: the foot's pitch is chosen to put the toe at its height
+        p2, g2 = fk_np(local, trans, rest)
+        g_ankle = g2[:, ankle]
+        foot_len = float(np.linalg.norm(off[toe]))
+        d = _unit(tgt[toe] - p2[:, ankle])
+        dz = np.maximum(d[:, 2], np.clip((floor_h[toe] - p2[:, ankle, 2]) / foot_len, -1.0, 1.0))
+        horiz, hlen = d.copy(), None
+        horiz[:, 2] = 0.0
+        hlen = np.linalg.norm(horiz, axis=-1, keepdims=True)
+        horiz = np.where(hlen > 1e-9, horiz / np.maximum(hlen, 1e-12), _unit(g_ankle @ off[toe] * [1, 1, 0] + [1e-9, 0, 0]))
+        d = horiz * np.sqrt(np.clip(1 - dz ** 2, 0, 1))[:, None]
+        d[:, 2] = dz
+        toe_low = (p2[:, ankle] + foot_len * _unit(g_ankle @ off[toe]))[:, 2] < floor_h[toe]
+        move = move | toe_low
+        aim = rotation_between(g_ankle @ off[toe], d)
+        g_new = np.where(move[:, None, None], aim @ g_ankle, g_ankle)
+        local[:, ankle] = np.swapaxes(g2[:, skeleton.PARENTS[ankle]], -1, -2) @ g_new
+        pos, glob = fk_np(local, trans, rest)
+        report.contacts[k] = contacts[k]
+        report.weights[k] = w[:, 0]
+
+
+def cleanup_metrics(motion: Motion, contacts: np.ndarray | None = None, targets: np.ndarray | None = None,
+                    floor: float = 0.0) -> dict[str, float]:
+    """The numbers the animator checks (cm, cm/s): where the feet are against the floor, how still the
+    feet are during ``contacts`` (2, N), how far head and wrists are from ``targets`` (N, 3, 4, 4).
+
+    lowest_cm: the lowest sole height over the take; median_lowest_cm: the median over frames of the lower
+    foot's sole height (0 = standing on the floor); below_cm: the deepest sole below the floor (0 if none);
+    contact_speed_cm_s / contact_speed_mean_cm_s: the fastest / mean speed of an ankle or toe-base joint
+    during its foot's contacts (the ankle moves when the heel lifts); contact_toe_speed_cm_s: the fastest
+    toe base (the planted ball of the foot); head_cm / wrist_cm: the largest head / wrist distance from its
+    target.
+    """
+    pos = fk_np(motion.local_rot.detach().cpu().double().numpy(), motion.trans.detach().cpu().double().numpy(),
+                _rest(motion))[0]
+    h = sole_height(pos, float(motion.scale), floor)
+    low = h.min(axis=1)
+    out = {"lowest_cm": float(low.min() * 100), "median_lowest_cm": float(np.median(low) * 100),
+           "below_cm": float(max(0.0, -h.min()) * 100)}
+    if contacts is not None and len(pos) > 1:
+        speeds, toes = [], []
+        for k, (ankle, toe) in enumerate(FEET):
+            v = np.linalg.norm(np.diff(pos[:, [ankle, toe]], axis=0), axis=-1) * motion.fps
+            both = contacts[k][1:] & contacts[k][:-1]
+            speeds.append(v.max(axis=-1)[both])
+            toes.append(v[both, 1])
+        v = np.concatenate(speeds)
+        out["contact_toe_speed_cm_s"] = float(np.concatenate(toes).max() * 100) if len(v) else 0.0
+        out["contact_frames"] = float(sum(int(c.sum()) for c in contacts))
+        out["contact_speed_cm_s"] = float(v.max() * 100) if len(v) else 0.0
+        out["contact_speed_mean_cm_s"] = float(v.mean() * 100) if len(v) else 0.0
+    if targets is not None:
+        t = np.asarray(targets)
+        out["head_cm"] = float(np.linalg.norm(pos[:, skeleton.HEAD] - t[:, 0, :3, 3], axis=-1).max() * 100)
+        out["wrist_cm"] = float(max(np.linalg.norm(pos[:, w] - t[:, 1 + k, :3, 3], axis=-1).max()
+                                    for k, w in enumerate((20, 21))) * 100)
+        out["wrist_mean_cm"] = float(np.mean([np.linalg.norm(pos[:, w] - t[:, 1 + k, :3, 3], axis=-1).mean()
+                                              for k, w in enumerate((20, 21))]) * 100)
+    return out

@@ -1,0 +1,60 @@
+"""Optional smoothing of a reconstructed Motion: a zero-phase Gaussian low-pass on rotations and root.
+
+Each joint's local rotation becomes a sign-continuous quaternion track, filtered component-wise with a
+symmetric Gaussian kernel (no lag: the filter is applied forwards and backwards at once) and
+renormalised; the root translation gets the same kernel. ``sigma_s`` is the kernel's standard deviation
+in seconds: 0.05 s (``DEFAULT_SIGMA_S``, the documented setting) removes the model's frame-to-frame
+jitter (its cut-off, where the gain halves, is about 3.7 Hz) and keeps steps, waves and turns. The ends
+are padded by reflection, so the first and last frames keep their values' trend.
+
+Run it before model/cleanup/clean.py: the pins (head, hands, feet) are then laid exactly on top of
+the smoothed body.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ..body.motion import Motion
+from ..errors import OptionError
+from ..geom.rotations import matrix_to_quaternion, quaternion_to_matrix
+
+__all__ = ["smooth_motion", "gaussian_filter", "DEFAULT_SIGMA_S"]
+
+DEFAULT_SIGMA_S = 0.05
+
+
+def gaussian_filter(x: np.ndarray, sigma: float) -> np.ndarray:
+    """Zero-phase Gaussian filter along axis 0 (sigma in samples), ends padded by reflection."""
+    x = np.asarray(x, dtype=np.float64)
+    if sigma <= 0 or len(x) < 3:
+        return x.copy()
+    r = max(1, int(np.ceil(3 * sigma)))
+    r = min(r, len(x) - 1)
+    k = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
+    k /= k.sum()
+    flat = x.reshape(len(x), -1)
+    pad = np.pad(flat, ((r, r), (0, 0)), mode="reflect", reflect_type="odd")
+    out = np.stack([np.convolve(pad[:, i], k, mode="valid") for i in range(flat.shape[1])], axis=1)
+    return out.reshape(x.shape)
+
+
+def smooth_motion(motion: Motion, sigma_s: float = DEFAULT_SIGMA_S) -> Motion:
+    """A new Motion low-passed with a Gaussian of ``sigma_s`` seconds (0: an unchanged copy)."""
+    if sigma_s < 0 or sigma_s > 1.0:
+        raise OptionError(f"smoothing sigma must be within 0-1 s, got {sigma_s:g}")
+    sigma = sigma_s * float(motion.fps)
+    rot = motion.local_rot.detach().cpu().double()
+    trans = motion.trans.detach().cpu().double().numpy()
+    if sigma > 0 and motion.num_frames >= 3:
+        q = matrix_to_quaternion(rot).numpy()  # (N, 22, 4)
+        dots = np.sum(q[1:] * q[:-1], axis=-1)
+        flips = np.cumprod(np.where(dots < 0, -1.0, 1.0), axis=0)
+        q[1:] *= flips[..., None]
+        q = gaussian_filter(q, sigma)
+        q /= np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
+        rot = quaternion_to_matrix(torch.from_numpy(q))
+        trans = gaussian_filter(trans, sigma)
+    return Motion(rot.to(motion.local_rot.dtype), torch.from_numpy(np.ascontiguousarray(trans)).to(motion.trans.dtype),
+                  motion.fps, gender=motion.gender, betas=motion.betas, source=motion.source,
+                  meta={**motion.meta, "smoothed_sigma_s": float(sigma_s)}, scale=motion.scale)

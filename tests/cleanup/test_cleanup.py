@@ -1,0 +1,165 @@
+"""model/cleanup: performer scale, head/hand pins, planted feet, smoothing, key reduction, the game-ready rig.
+
+Everything runs on ground truth (the bundled Bandai take retargeted to SMPL) with synthetic damage
+(foot sliding, jitter), never on the bundled weights: the checks do not depend on the model's quality.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from model.body import skeleton
+from model.body.motion import Motion
+from model.cleanup import keys as K
+from model.cleanup.calibrate import calibrate_performer
+from model.cleanup.clean import CleanupOptions, clean_motion, cleanup_metrics, fk_np, sole_height
+from model.cleanup.smooth import DEFAULT_SIGMA_S, smooth_motion
+from model.convert import key_fraction, reduce_rig_keys, rig_groups, rig_heads, rig_layout, rig_pose
+from model.eval.evaluate import evaluate_motion
+from model.geom import rotations as R
+from helpers import ROOT
+
+
+@pytest.fixture(scope="module")
+def take() -> Motion:
+    from model.mocap.io import load_motion
+
+    return load_motion(ROOT / "assets" / "sample_take.bvh", fps=60.0)
+
+
+def scaled(m: Motion, s: float) -> Motion:
+    """The same take by a performer s times as tall (the floor stays at z = 0)."""
+    return Motion(m.local_rot.double(), m.trans.double() * s, m.fps, scale=s)
+
+
+def targets_of(m: Motion) -> np.ndarray:
+    pos, rot = m.global_joints()
+    idx = list(skeleton.SPARSE_JOINTS)
+    t = np.tile(np.eye(4), (m.num_frames, 3, 1, 1))
+    t[:, :, :3, :3] = rot[:, idx].double().numpy()
+    t[:, :, :3, 3] = pos[:, idx].double().numpy()
+    return t
+
+
+def sliding(m: Motion, amp_deg: float = 4.0, seed: int = 0) -> Motion:
+    """Damage like the weak model's: legs and arms wobble (feet wander ~6 cm at up to ~0.5 m/s), the body
+    sinks 4 cm, the hands miss their targets."""
+    g = torch.Generator().manual_seed(seed)
+    n = m.num_frames
+    t = torch.arange(n, dtype=torch.float64) / m.fps
+    aa = torch.zeros(n, 22, 3, dtype=torch.float64)
+    for j in (1, 2, 4, 5, 16, 17, 18, 19):
+        f = 0.3 + 0.9 * torch.rand(3, generator=g, dtype=torch.float64)
+        ph = 6.28 * torch.rand(3, generator=g, dtype=torch.float64)
+        aa[:, j] = torch.deg2rad(torch.tensor(amp_deg, dtype=torch.float64)) * torch.sin(6.28 * f * t[:, None] + ph)
+    local = m.local_rot.double() @ R.axis_angle_to_matrix(aa)
+    return Motion(local, m.trans.double() - torch.tensor([0.0, 0.0, 0.04], dtype=torch.float64), m.fps, scale=m.scale)
+
+
+def jittery(m: Motion, deg: float = 1.5, seed: int = 1) -> Motion:
+    g = torch.Generator().manual_seed(seed)
+    aa = torch.randn(m.num_frames, 22, 3, generator=g, dtype=torch.float64) * np.radians(deg)
+    return Motion(m.local_rot.double() @ R.axis_angle_to_matrix(aa), m.trans.double(), m.fps, scale=m.scale)
+
+
+def test_calibration_from_head_height_and_typed_height(take):
+    for s in (1.0, 0.88, 1.1):
+        head = scaled(take, s).global_joints()[0][:, skeleton.HEAD, 2].numpy()
+        cal = calibrate_performer(head)
+        assert abs(cal.scale - s) < 0.015 * s, cal.how
+        assert cal.floor == 0.0 and not cal.warnings
+    assert abs(calibrate_performer(head, height=1.54).scale - 0.88) < 1e-9
+    # an eye-level origin: the head is never near 1.6 m above z = 0
+    eye = calibrate_performer(head - 1.6)
+    assert eye.scale == 1.0 and eye.warnings and abs(eye.floor - (np.percentile(head - 1.6, 95) - 1.64)) < 1e-9
+    with pytest.raises(ValueError, match="height"):
+        calibrate_performer(head, height=3.0)
+
+
+@pytest.mark.parametrize("s", [1.0, 0.88])
+def test_feet_planted_on_the_floor_head_and_wrists_on_target(take, s):
+    gt = scaled(take, s)
+    bad = sliding(gt)
+    targets = targets_of(gt)
+    fixed, report = clean_motion(bad, targets)
+    before = cleanup_metrics(bad, report.contacts, targets)
+    after = cleanup_metrics(fixed, report.contacts, targets)
+    assert before["below_cm"] > 3.0 and before["contact_speed_mean_cm_s"] > 10.0  # the damage is real
+    assert report.contacts.mean() > 0.7  # the take stands still: both feet are down most of the time
+    assert abs(after["lowest_cm"]) <= 3.0 and abs(after["median_lowest_cm"]) <= 3.0
+    assert after["below_cm"] <= 1.0
+    assert after["contact_speed_mean_cm_s"] < 2.0
+    assert after["head_cm"] < 1.0 and after["wrist_cm"] < 1.0
+    gt_pos = gt.global_joints()[0]
+    e_bad = evaluate_motion(bad, gt)["mpjpe"]
+    e_fixed = evaluate_motion(fixed, gt)["mpjpe"]
+    assert e_fixed <= e_bad + 0.5, (e_bad, e_fixed)
+    assert fixed.scale == s and torch.equal(fixed.trans.new_tensor(0), torch.tensor(0.0, dtype=fixed.trans.dtype))
+    assert bad.local_rot.data_ptr() != fixed.local_rot.data_ptr()  # the raw result is kept as it was
+    # the planted toe does not move while pinned
+    pos = fk_np(fixed.local_rot.numpy(), fixed.trans.numpy(), fixed.rest_joints(torch.float64).numpy())[0]
+    for k, toe in enumerate((10, 11)):
+        on = report.contacts[k][1:] & report.contacts[k][:-1]
+        v = np.linalg.norm(np.diff(pos[:, toe], axis=0), axis=-1)[on] * gt.fps
+        assert v.max() < 0.01
+    assert gt_pos.shape[0] == pos.shape[0]
+
+
+def test_switches_and_floor(take):
+    gt = scaled(take, 1.0)
+    bad = sliding(gt)
+    only_pins, rep = clean_motion(bad, targets_of(gt), CleanupOptions(feet=False))
+    assert not rep.contacts.any()
+    assert torch.allclose(only_pins.local_rot[:, 4], bad.local_rot[:, 4].double())  # legs untouched
+    nothing, _ = clean_motion(bad, None, CleanupOptions(pin_head=False, pin_hands=False, feet=False))
+    assert torch.allclose(nothing.local_rot, bad.local_rot.double()) and torch.allclose(nothing.trans, bad.trans)
+    raised, _ = clean_motion(bad, None, CleanupOptions(pin_head=False, pin_hands=False, floor=0.05))
+    pos = raised.global_joints()[0].double().numpy()
+    assert sole_height(pos, 1.0, 0.05).min() > -0.01
+
+
+def test_smoothing_cuts_jitter_and_keeps_the_pose(take):
+    gt = scaled(take, 1.0)
+    noisy = jittery(gt)
+    smooth = smooth_motion(noisy, DEFAULT_SIGMA_S)
+    a, b = evaluate_motion(noisy, gt), evaluate_motion(smooth, gt)
+    assert b["jitter"] <= 0.4 * a["jitter"], (a["jitter"], b["jitter"])
+    assert b["mpjpe"] < a["mpjpe"] + 0.5
+    assert torch.equal(smooth_motion(noisy, 0.0).local_rot, noisy.local_rot)
+    assert smooth.num_frames == noisy.num_frames and smooth.meta["smoothed_sigma_s"] == DEFAULT_SIGMA_S
+
+
+def test_key_reduction_within_tolerance(take):
+    gt = scaled(take, 1.0)
+    lay = rig_layout(gt.rest_joints(torch.float64), naming="blender", root=True, lift=True)
+    pose = rig_pose(gt.local_rot, gt.trans, lay, fps=gt.fps)
+    keys, slope = reduce_rig_keys(pose, lay, tol=0.005)
+    assert key_fraction(pose, keys) <= 0.25
+    dense = pose.flat()
+    approx = dense.copy()
+    for (_, _, cols), kk in zip(rig_groups(pose), keys):
+        approx[:, cols] = K.hermite(kk, dense[kk][:, cols], slope[kk][:, cols], len(dense))
+    err = np.linalg.norm(rig_heads(pose.with_flat(approx), lay) - rig_heads(pose, lay), axis=-1)
+    assert err.max() <= 0.005
+    # the handles reproduce the Hermite curve (what Blender evaluates for FREE handles a third of the way)
+    kk = keys[0]
+    left, right = K.key_handles(kk, dense[kk][:, :4], slope[kk][:, :4], 1.0 + kk)
+    assert np.allclose(right[:-1, :, 0], (1.0 + kk[:-1] + np.diff(kk) / 3)[:, None])
+    assert np.allclose(left[1:, :, 0], (1.0 + kk[1:] - np.diff(kk) / 3)[:, None])
+
+
+@pytest.mark.parametrize("kw", [{}, {"naming": "blender", "root": True, "lift": True}])
+def test_rig_pose_is_the_smpl_motion(take, kw):
+    gt = scaled(take, 0.88)
+    rest = gt.rest_joints(torch.float64)
+    lay = rig_layout(rest, **kw)
+    heads = rig_heads(rig_pose(gt.local_rot, gt.trans, lay, fps=gt.fps), lay)
+    assert np.abs(heads[:, :22] - gt.global_joints()[0].numpy()).max() < 1e-6
+    if kw:
+        assert lay.names[22] == "root" and lay.parents[0] == 22 and np.allclose(lay.heads[22], 0)
+        assert abs(min(lay.heads[10, 2], lay.heads[11, 2]) - 0.025 * 0.88) < 1e-9  # rest feet on the floor
+        inplace = rig_heads(rig_pose(gt.local_rot, gt.trans, lay, fps=gt.fps, in_place=True), lay)
+        assert np.abs(inplace[:, 0, :2]).max() < 0.01
+        assert all(n.endswith((".L", ".R")) == (n[:-2] + (".R" if n.endswith(".L") else ".L") in lay.names)
+                   for n in lay.names)
