@@ -21,7 +21,7 @@ Tensor = torch.Tensor
 
 DEFAULT_WEIGHTS = ASSETS_DIR / "mmd_weights.safetensors"
 LICENCE_NOTE = (
-    "Trained on the Bandai Namco Research Motion Dataset 2 (Bandai Namco Research Inc., CC BY-NC 4.0, "
+    "Trained on the Bandai Namco Research Motion Datasets 1 and 2 (Bandai Namco Research Inc., CC BY-NC 4.0, "
     "https://github.com/BandaiNamcoResearchInc/Bandai-Namco-Research-Motiondataset). "
     "These weights are for non-commercial use only."
 )
