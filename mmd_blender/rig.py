@@ -207,7 +207,9 @@ def add_body_mesh(obj: bpy.types.Object, collection: bpy.types.Collection,
                   body: "BodyMesh") -> bpy.types.Object:  # noqa: F821 (model.body.mesh.BodyMesh)
     """A mesh object from a model.body.mesh.BodyMesh (SMPL axes), one vertex group per SMPL bone, skinned."""
     mesh = bpy.data.meshes.new(f"{obj.name} body")
-    mesh.from_pydata(body.to_z_up().tolist(), [], body.polygons())
+    # the mesh is in SMPL's rest pose; the game-ready rig's rest joints are lifted (feet on z = 0): follow them
+    verts = np.asarray(body.to_z_up(), dtype=np.float64) + np.array([0.0, 0.0, float(layout_of(obj).lift)])
+    mesh.from_pydata(verts.tolist(), [], body.polygons())
     mesh.polygons.foreach_set("use_smooth", np.ones(len(mesh.polygons), dtype=bool))
     mesh.update()
     ob = _bind(obj, collection, mesh)

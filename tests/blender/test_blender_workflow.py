@@ -135,3 +135,26 @@ def test_reduced_bezier_keys_evaluate_within_tolerance_in_blender(scene):
     raw = bpy.data.actions[f"{action.name} raw"]
     assert raw.use_fake_user and raw["mmd_raw_of"] == action.name  # the unreduced result stays reachable
     assert reduced.animation_data.action == action
+
+
+def test_body_mesh_follows_the_lifted_game_rig(scene):
+    """The skinned body sits on the game rig's bones (its rest is lifted so the feet are on z = 0): the
+    deformed mesh's feet are where the armature's feet are, not 1.2 m below (a regression seen in the demo)."""
+    from mmd_blender import rig
+
+    motion = synthetic_motion(n=30)
+    obj, _ = rig.add_result(scene, motion, name="body", frame_start=1, proxy_mesh=True)
+    body = rig.body_of(obj)
+    assert body is not None and float(rig.layout_of(obj).lift) > 0.5
+    scene.frame_set(10)
+    dg = bpy.context.evaluated_depsgraph_get()
+    ev = body.evaluated_get(dg)
+    m = ev.to_mesh()
+    z = np.array([(ev.matrix_world @ v.co).z for v in m.vertices])
+    ev.to_mesh_clear()
+    names = rig.bone_names(obj)
+    feet = [obj.matrix_world @ obj.pose.bones[names[j]].head for j in (7, 8, 10, 11)]  # ankles, toe bases
+    lowest_joint = min(p.z for p in feet)
+    assert abs(float(z.min()) - lowest_joint) < 0.15, (float(z.min()), lowest_joint)
+    head = obj.matrix_world @ obj.pose.bones[names[15]].head
+    assert abs(float(z.max()) - head.z) < 0.3, (float(z.max()), head.z)
