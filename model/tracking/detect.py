@@ -345,19 +345,16 @@ def _level(c: float) -> str:
 
 def detection_summary(info: Mapping[str, Any], name: str = "") -> str:
     """One line: the convention and offsets a Tracking was read with, how sure, and why."""
-    bits = []
-    conv = info.get("convention")
-    if conv:
-        how = info.get("convention_how", "")
-        c = info.get("convention_confidence")
-        sure = f"{_level(c)} confidence {c:.2f}" if isinstance(c, (int, float)) and how not in ("given", "file header") else how
-        bits.append(f"convention {conv} ({sure})")
-    off = info.get("offsets")
-    if off:
-        how = info.get("offsets_how", "given")
-        c = info.get("offsets_confidence")
-        sure = f"{_level(c)} confidence {c:.2f}: {how}" if isinstance(c, (int, float)) and how not in ("given", "file header") else how
-        bits.append(f"offsets {off} ({sure})")
+    def part(key: str, default_how: str, with_how: bool) -> str | None:
+        value = info.get(key)
+        if not value:
+            return None
+        how, c = info.get(f"{key}_how", default_how), info.get(f"{key}_confidence")
+        if isinstance(c, (int, float)) and how not in ("given", "file header"):
+            how = f"{_level(c)} confidence {c:.2f}" + (f": {how}" if with_how else "")
+        return f"{key} {value} ({how})"
+
+    bits = [p for p in (part("convention", "", False), part("offsets", "given", True)) if p]
     if info.get("units"):
         bits.append(f"units {info['units']}")
     text = "; ".join(bits)
