@@ -20,6 +20,8 @@ from hypothesis.extra import numpy as hnp
 
 import fuzz_support as F
 
+pytestmark = pytest.mark.slow  # ~30 s of generated inputs: the full suite (CI) runs it, the fast lane does not
+
 # generated examples per reader (the README's reliability table quotes these)
 EXAMPLES = {"tracking csv": 320, "tracking long csv": 300, "tracking jsonl": 320, "tracking json array": 300,
             "tracking bvh": 300, "motion bvh": 300, "amass npz": (200, 120), "joint map": (180, 120),
