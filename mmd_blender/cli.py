@@ -89,8 +89,8 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--no-calibrate", action="store_true", help="keep the SMPL male size (no performer scale)")
     a.add_argument("--no-feet", action="store_true", help="no foot contacts / locking / floor")
     a.add_argument("--no-pin", action="store_true", help="do not put head and wrists exactly on the tracking")
-    a.add_argument("--smooth", type=float, nargs="?", const=0.05, default=0.0, metavar="SIGMA_S",
-                   help="zero-phase Gaussian smoothing (seconds; bare --smooth: the documented 0.05)")
+    a.add_argument("--smooth", type=float, nargs="?", const=0.03, default=0.0, metavar="SIGMA_S",
+                   help="zero-phase Gaussian smoothing (seconds; bare --smooth: the documented 0.03)")
     a.add_argument("--reduce-keys", type=float, nargs="?", const=0.5, default=None, metavar="CM",
                    help="Bezier keys within this many cm of the per-frame animation (bare: 0.5) instead of a key "
                         "per frame")

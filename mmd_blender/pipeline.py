@@ -365,6 +365,8 @@ def postprocess(take: Take, raw: "Motion", finish: Finish | None = None, floor: 
     if not (finish.feet or finish.pin):
         return motion, model.CleanupReport()
     targets = take.joints if take.joints.shape[0] == motion.num_frames else None
+    if targets is not None and finish.smooth_s > 0:  # the pins would bring the trackers' jitter back
+        targets = model.smooth_transforms(targets, motion.fps, finish.smooth_s)
     opts = model.CleanupOptions(pin_head=finish.pin, pin_hands=finish.pin, feet=finish.feet, floor=floor)
     return model.clean_motion(motion, targets, opts)
 

@@ -89,8 +89,8 @@ class VRMocapSceneSettings(bpy.types.PropertyGroup):
                                 description="Head and wrists exactly on the tracking (arm IK)")
     smooth: bpy.props.BoolProperty(name="Smooth", default=False,
                                    description="Zero-phase low-pass on rotations and root (the raw result is kept)")
-    smooth_sigma: bpy.props.FloatProperty(name="Sigma", default=0.05, min=0.005, max=1.0, unit="TIME_ABSOLUTE",
-                                          description="Gaussian standard deviation in seconds (0.05: the documented "
+    smooth_sigma: bpy.props.FloatProperty(name="Sigma", default=0.03, min=0.005, max=1.0, unit="TIME_ABSOLUTE",
+                                          description="Gaussian standard deviation in seconds (0.03: the documented "
                                                       "setting)")
     reduce_keys: bpy.props.BoolProperty(name="Reduce Keys", default=False,
                                         description="Few Bezier keys within a position tolerance instead of a key per "

@@ -61,6 +61,7 @@ _EXPORTS: dict[str, str] = {
     "Calibration": "cleanup.calibrate", "calibrate_performer": "cleanup.calibrate",
     "CleanupOptions": "cleanup.clean", "CleanupReport": "cleanup.clean", "clean_motion": "cleanup.clean",
     "cleanup_metrics": "cleanup.clean", "sole_height": "cleanup.clean", "smooth_motion": "cleanup.smooth",
+    "smooth_transforms": "cleanup.smooth", "DEFAULT_SIGMA_S": "cleanup.smooth",
     "key_handles": "cleanup.keys",
     # armature layout and conversion
     "RigLayout": "convert", "rig_layout": "convert", "rig_channels": "convert", "RigPose": "convert",

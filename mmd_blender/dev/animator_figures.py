@@ -62,16 +62,23 @@ def figures() -> dict:
             out["feet"][name] = rows
     # D: smoothing and key reduction on the default result
     base, result, _ = _metrics(auto, rec, pipeline.Finish(), gt1)
-    smooth, sresult, _ = _metrics(auto, rec, pipeline.Finish(smooth_s=0.05), gt1)
-    out["smoothing"] = {"sigma_s": 0.05, "jitter_off": base["jitter"], "jitter_on": smooth["jitter"],
+    sigma = model.DEFAULT_SIGMA_S
+    smooth, sresult, _ = _metrics(auto, rec, pipeline.Finish(smooth_s=sigma), gt1)
+    out["smoothing"] = {"sigma_s": sigma, "jitter_off": base["jitter"], "jitter_on": smooth["jitter"],
                         "jitter_cut": 1 - smooth["jitter"] / base["jitter"], "mpjpe_off": base["mpjpe"],
-                        "mpjpe_on": smooth["mpjpe"]}
+                        "mpjpe_on": smooth["mpjpe"], "hand_pe_off": base["hand_pe"],
+                        "hand_pe_on": smooth["hand_pe"], "wrist_cm_on": smooth.get("wrist_cm")}
+    out["smoothing"]["sweep"] = {}
+    for s in (0.02, 0.03, 0.04, 0.05, 0.1):
+        m = _metrics(auto, rec, pipeline.Finish(smooth_s=s), gt1)[0]
+        out["smoothing"]["sweep"][f"{s:g}"] = {"jitter_cut": 1 - m["jitter"] / base["jitter"],
+                                               "mpjpe_rise": m["mpjpe"] - base["mpjpe"], "hand_pe": m["hand_pe"]}
     lay = model.rig_layout(result.rest_joints().double(), naming="blender", root=True, lift=True)
     import numpy as np
 
     from model.cleanup import keys as K
 
-    for label, motion in (("default", result), ("default + smoothing 0.05 s", sresult)):
+    for label, motion in (("default", result), (f"default + smoothing {sigma:g} s", sresult)):
         pose = model.rig_pose(motion.local_rot, motion.trans, lay, fps=motion.fps)
         keys, slope = model.reduce_rig_keys(pose, lay, tol=0.005)
         dense = pose.flat()

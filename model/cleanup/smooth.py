@@ -3,12 +3,14 @@
 Each joint's local rotation becomes a sign-continuous quaternion track, filtered component-wise with a
 symmetric Gaussian kernel (no lag: the filter is applied forwards and backwards at once) and
 renormalised; the root translation gets the same kernel. ``sigma_s`` is the kernel's standard deviation
-in seconds: 0.05 s (``DEFAULT_SIGMA_S``, the documented setting) removes the model's frame-to-frame
-jitter (its cut-off, where the gain halves, is about 3.7 Hz) and keeps steps, waves and turns. The ends
+in seconds: 0.03 s (``DEFAULT_SIGMA_S``, the documented setting; the gain halves at about 6 Hz) removes
+frame-to-frame jitter and keeps steps, waves and turns (bundled sample, default cleanup: jitter -82 %,
+MPJPE +0.03 cm, wrists within 1 cm of the controllers; 0.05 s: -85 %, +0.14 cm, 1.7 cm). The ends
 are padded by reflection, so the first and last frames keep their values' trend.
 
 Run it before model/cleanup/clean.py: the pins (head, hands, feet) are then laid exactly on top of
-the smoothed body.
+the smoothed body. The pins follow the tracked head and controllers, whose own jitter would come back
+with them, so with smoothing on the pin targets get the same kernel (``smooth_transforms``).
 """
 from __future__ import annotations
 
@@ -19,9 +21,9 @@ from ..body.motion import Motion
 from ..errors import OptionError
 from ..geom.rotations import matrix_to_quaternion, quaternion_to_matrix
 
-__all__ = ["smooth_motion", "gaussian_filter", "DEFAULT_SIGMA_S"]
+__all__ = ["smooth_motion", "smooth_transforms", "gaussian_filter", "DEFAULT_SIGMA_S"]
 
-DEFAULT_SIGMA_S = 0.05
+DEFAULT_SIGMA_S = 0.03
 
 
 def gaussian_filter(x: np.ndarray, sigma: float) -> np.ndarray:
@@ -39,22 +41,46 @@ def gaussian_filter(x: np.ndarray, sigma: float) -> np.ndarray:
     return out.reshape(x.shape)
 
 
+def _smooth_rotations(rot: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Rotation matrices (N, ..., 3, 3) low-passed along axis 0 as sign-continuous quaternions (float64)."""
+    q = matrix_to_quaternion(rot.double()).numpy()            # (N, ..., 4)
+    dots = np.sum(q[1:] * q[:-1], axis=-1)
+    flips = np.cumprod(np.where(dots < 0, -1.0, 1.0), axis=0)
+    q[1:] *= flips[..., None]
+    q = gaussian_filter(q, sigma)
+    q /= np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
+    return quaternion_to_matrix(torch.from_numpy(q))
+
+
+def _check_sigma(sigma_s: float) -> None:
+    if not 0 <= sigma_s <= 1.0:
+        raise OptionError(f"smoothing sigma must be within 0-1 s, got {sigma_s:g}")
+
+
 def smooth_motion(motion: Motion, sigma_s: float = DEFAULT_SIGMA_S) -> Motion:
     """A new Motion low-passed with a Gaussian of ``sigma_s`` seconds (0: an unchanged copy)."""
-    if sigma_s < 0 or sigma_s > 1.0:
-        raise OptionError(f"smoothing sigma must be within 0-1 s, got {sigma_s:g}")
+    _check_sigma(sigma_s)
     sigma = sigma_s * float(motion.fps)
     rot = motion.local_rot.detach().cpu().double()
     trans = motion.trans.detach().cpu().double().numpy()
     if sigma > 0 and motion.num_frames >= 3:
-        q = matrix_to_quaternion(rot).numpy()  # (N, 22, 4)
-        dots = np.sum(q[1:] * q[:-1], axis=-1)
-        flips = np.cumprod(np.where(dots < 0, -1.0, 1.0), axis=0)
-        q[1:] *= flips[..., None]
-        q = gaussian_filter(q, sigma)
-        q /= np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
-        rot = quaternion_to_matrix(torch.from_numpy(q))
+        rot = _smooth_rotations(rot, sigma)
         trans = gaussian_filter(trans, sigma)
     return Motion(rot.to(motion.local_rot.dtype), torch.from_numpy(np.ascontiguousarray(trans)).to(motion.trans.dtype),
                   motion.fps, gender=motion.gender, betas=motion.betas, source=motion.source,
                   meta={**motion.meta, "smoothed_sigma_s": float(sigma_s)}, scale=motion.scale)
+
+
+def smooth_transforms(transforms: np.ndarray, fps: float, sigma_s: float = DEFAULT_SIGMA_S) -> np.ndarray:
+    """Rigid transforms (N, ..., 4, 4), e.g. a Take's tracked joints, low-passed like smooth_motion.
+
+    The pins of model/cleanup/clean.py follow these, so a smoothed body keeps smooth head and hands.
+    """
+    _check_sigma(sigma_s)
+    t = np.array(transforms, dtype=np.float64)
+    sigma = sigma_s * float(fps)
+    if sigma <= 0 or len(t) < 3:
+        return t
+    t[..., :3, :3] = _smooth_rotations(torch.from_numpy(t[..., :3, :3]), sigma).numpy()
+    t[..., :3, 3] = gaussian_filter(t[..., :3, 3], sigma)
+    return t

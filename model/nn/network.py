@@ -441,6 +441,7 @@ def count_parameters(model: nn.Module) -> int:
 CONFIGS: dict[str, dict] = {
     "mmd": {},
     "mmd_small": dict(latent=64, blocks=[2, 1, 1, 1, 2]),
+    "mmd_mid": dict(latent=128, blocks=[2, 1, 1, 1, 2]),   # the AGRoL peer's size and step time on CPU
     "mmd_tiny": dict(latent=16, window=16, blocks=[1, 1, 1, 1, 1]),
     "mmd_forward_tmm": dict(bidirectional=False),
     "mmd_no_smm": dict(spatial=False),

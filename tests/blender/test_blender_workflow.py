@@ -158,3 +158,24 @@ def test_body_mesh_follows_the_lifted_game_rig(scene):
     assert abs(float(z.min()) - lowest_joint) < 0.15, (float(z.min()), lowest_joint)
     head = obj.matrix_world @ obj.pose.bones[names[15]].head
     assert abs(float(z.max()) - head.z) < 0.3, (float(z.max()), head.z)
+
+
+def test_smoothing_smooths_the_pinned_head_and_hands(addon):
+    """pipeline.postprocess with smoothing on: the pins follow the smoothed trackers, so the cleaned
+    result keeps the cut in jitter (pinned to the raw trackers it came back, issue 10)."""
+    import torch
+
+    from mmd_blender import pipeline
+    from mmd_blender.model_api import model
+
+    motion = synthetic_motion(n=240)
+    g = torch.Generator().manual_seed(2)
+    noise = model.axis_angle_to_matrix(torch.randn(240, 22, 3, generator=g, dtype=torch.float64) * np.radians(1.5))
+    noisy = model.Motion(motion.local_rot.double() @ noise, motion.trans.double(), motion.fps)
+    take = pipeline.take_from_motion(noisy, "noisy", "noisy.npz")    # trackers as jittery as the body
+    take.joints[..., :3, 3] += np.random.default_rng(0).normal(0, 0.003, take.joints[..., :3, 3].shape)
+    jitter = {}
+    for s in (0.0, 0.03):
+        out, _ = pipeline.postprocess(take, noisy, pipeline.Finish(feet=False, smooth_s=s))
+        jitter[s] = model.evaluate_motion(out, motion)["jitter"]
+    assert jitter[0.03] <= 0.4 * jitter[0.0], jitter

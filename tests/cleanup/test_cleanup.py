@@ -14,7 +14,7 @@ from model.body.motion import Motion
 from model.cleanup import keys as K
 from model.cleanup.calibrate import calibrate_performer
 from model.cleanup.clean import CleanupOptions, clean_motion, cleanup_metrics, fk_np, sole_height
-from model.cleanup.smooth import DEFAULT_SIGMA_S, smooth_motion
+from model.cleanup.smooth import DEFAULT_SIGMA_S, smooth_motion, smooth_transforms
 from model.convert import key_fraction, reduce_rig_keys, rig_groups, rig_heads, rig_layout, rig_pose
 from model.eval.evaluate import evaluate_motion
 from model.geom import rotations as R
@@ -128,6 +128,48 @@ def test_smoothing_cuts_jitter_and_keeps_the_pose(take):
     assert b["mpjpe"] < a["mpjpe"] + 0.5
     assert torch.equal(smooth_motion(noisy, 0.0).local_rot, noisy.local_rot)
     assert smooth.num_frames == noisy.num_frames and smooth.meta["smoothed_sigma_s"] == DEFAULT_SIGMA_S
+
+
+def test_smooth_transforms_keep_rigid_transforms_and_cut_noise(take):
+    clean = targets_of(scaled(take, 1.0))
+    g = np.random.default_rng(3)
+    noisy = clean.copy()
+    noisy[..., :3, 3] += g.normal(0, 0.004, noisy[..., :3, 3].shape)          # 4 mm tracker noise
+    noisy[..., :3, :3] = (R.axis_angle_to_matrix(torch.from_numpy(g.normal(0, np.radians(1.0), noisy.shape[:2] + (3,))))
+                          .numpy() @ noisy[..., :3, :3])
+    out = smooth_transforms(noisy, take.fps, DEFAULT_SIGMA_S)
+    assert out.shape == noisy.shape and np.array_equal(out[..., 3, :], noisy[..., 3, :])
+    rot = out[..., :3, :3]
+    assert np.abs(rot @ np.swapaxes(rot, -1, -2) - np.eye(3)).max() < 1e-9 and np.linalg.det(rot).min() > 0.999
+    def accel(t):  # mean frame-to-frame acceleration of the positions
+        return np.linalg.norm(np.diff(t[..., :3, 3], 2, axis=0), axis=-1).mean()
+
+    assert accel(out) < 0.4 * accel(noisy), (accel(noisy), accel(out))
+    err_in = np.linalg.norm(noisy[..., :3, 3] - clean[..., :3, 3], axis=-1).mean()
+    err_out = np.linalg.norm(out[..., :3, 3] - clean[..., :3, 3], axis=-1).mean()
+    assert err_out < err_in, (err_in, err_out)
+    assert np.array_equal(smooth_transforms(noisy, take.fps, 0.0), noisy)
+    with pytest.raises(ValueError, match="sigma"):
+        smooth_transforms(noisy, take.fps, -1.0)
+
+
+def test_smoothing_with_pins_keeps_the_result_smooth(take):
+    """What pipeline.postprocess runs with smoothing on: smooth the body and the pin targets, then pin.
+    Pinning to the raw (jittery) trackers would bring their jitter back into head and hands."""
+    gt = scaled(take, 1.0)
+    tracked = targets_of(jittery(gt, deg=1.0, seed=5))
+    body = jittery(gt)
+    opts = CleanupOptions(feet=False)
+    raw, _ = clean_motion(body, tracked, opts)
+    smoothed, _ = clean_motion(smooth_motion(body), smooth_transforms(tracked, gt.fps), opts)
+    a, b = evaluate_motion(raw, gt), evaluate_motion(smoothed, gt)
+    assert b["jitter"] <= 0.4 * a["jitter"], (a["jitter"], b["jitter"])
+    assert b["mpjpe"] < a["mpjpe"] + 0.5
+    on_smoothed = cleanup_metrics(smoothed, None, smooth_transforms(tracked, gt.fps))
+    assert on_smoothed["head_cm"] < 0.1 and on_smoothed["wrist_cm"] < 1.0, on_smoothed
+    truth = targets_of(gt)[:, :, :3, 3]
+    pos = smoothed.global_joints()[0].double().numpy()[:, list(skeleton.SPARSE_JOINTS)]
+    assert np.linalg.norm(pos - truth, axis=-1).mean() < np.linalg.norm(tracked[:, :, :3, 3] - truth, axis=-1).mean()
 
 
 def test_key_reduction_within_tolerance(take):
