@@ -9,8 +9,7 @@ from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from . import ghost, heatmap, pipeline, preferences, rig, takes
 from .ops_import import report_error
-from .ops_run import VRMOCAP_OT_run, _action_name
-from .properties import RUN_DEVICE_ITEMS
+from .ops_run import RunOptions, VRMOCAP_OT_run, _action_name
 from .model_api import model
 
 GT_GLOB = "*.npz;*.bvh"
@@ -86,20 +85,14 @@ class VRMOCAP_OT_benchmark(bpy.types.Operator, ImportHelper):
             return {"CANCELLED"}
 
 
-class VRMOCAP_OT_run_compare(bpy.types.Operator):
+class VRMOCAP_OT_run_compare(RunOptions, bpy.types.Operator):
     """Reconstruct a ground-truth take and score it against its ghost (heatmap, metrics)"""
 
     bl_idname = "vrmocap.run_compare"
     bl_label = "Run MMD and Compare"
     bl_options = {"REGISTER", "UNDO"}
-    # Run MMD's options and its worker / modal machinery, reused as they are (a registered operator cannot
-    # be subclassed: Blender then refuses the parent's poll); only preparing and finishing differ.
-    take: bpy.props.StringProperty(name="Take", description="Ground-truth take collection (default: the active take)")
-    steps: bpy.props.IntProperty(name="Steps", default=0, min=0, description="Diffusion steps (0: model default)")
-    seed: bpy.props.IntProperty(name="Seed", default=0, min=0)
-    overlap: bpy.props.IntProperty(name="Window Overlap", default=-1, min=-1,
-                                   description="Frames shared by consecutive windows (-1: model default)")
-    device: bpy.props.EnumProperty(name="Device", items=RUN_DEVICE_ITEMS, default="PREFS")
+    # Run MMD's options (RunOptions) and its worker / modal machinery, reused as they are (a registered
+    # operator cannot be subclassed: Blender then refuses the parent's poll); only preparing and finishing differ.
 
     _job = None
     _timer = None
@@ -282,6 +275,10 @@ class VRMOCAP_OT_jump_worst_frame(bpy.types.Operator):
 
 
 class _HeatmapExport(ExportHelper):
+    """File export of the active heatmap: a subclass sets filename_ext, suffix and write()."""
+
+    suffix = ""
+
     @classmethod
     def poll(cls, context: bpy.types.Context) -> bool:
         return context.scene is not None and heatmap.active_heatmap(context) is not None
@@ -293,6 +290,17 @@ class _HeatmapExport(ExportHelper):
             self.filepath = str(Path(bpy.path.abspath("//") or Path.home()) / f"{stem}{self.suffix}{self.filename_ext}")
         return super().invoke(context, event)
 
+    def write(self, context: bpy.types.Context) -> Path:
+        raise NotImplementedError
+
+    def execute(self, context: bpy.types.Context) -> set[str]:
+        try:
+            path = self.write(context)
+        except Exception as ex:
+            return report_error(self, ex, self.filepath)
+        self.report({"INFO"}, f"Wrote {path}")
+        return {"FINISHED"}
+
 
 class VRMOCAP_OT_export_errors(bpy.types.Operator, _HeatmapExport):
     """Export the per-frame per-joint position errors (cm) as CSV"""
@@ -303,13 +311,8 @@ class VRMOCAP_OT_export_errors(bpy.types.Operator, _HeatmapExport):
     suffix = "_errors"
     filter_glob: bpy.props.StringProperty(default="*.csv", options={"HIDDEN"})
 
-    def execute(self, context: bpy.types.Context) -> set[str]:
-        try:
-            path = heatmap.export_csv(heatmap.active_heatmap(context), context.scene, self.filepath)
-        except Exception as ex:
-            return report_error(self, ex, self.filepath)
-        self.report({"INFO"}, f"Wrote {path}")
-        return {"FINISHED"}
+    def write(self, context: bpy.types.Context) -> Path:
+        return heatmap.export_csv(heatmap.active_heatmap(context), context.scene, self.filepath)
 
 
 class VRMOCAP_OT_export_summary(bpy.types.Operator, _HeatmapExport):
@@ -321,13 +324,8 @@ class VRMOCAP_OT_export_summary(bpy.types.Operator, _HeatmapExport):
     suffix = "_summary"
     filter_glob: bpy.props.StringProperty(default="*.json", options={"HIDDEN"})
 
-    def execute(self, context: bpy.types.Context) -> set[str]:
-        try:
-            path = heatmap.export_json(heatmap.active_heatmap(context), self.filepath)
-        except Exception as ex:
-            return report_error(self, ex, self.filepath)
-        self.report({"INFO"}, f"Wrote {path}")
-        return {"FINISHED"}
+    def write(self, context: bpy.types.Context) -> Path:
+        return heatmap.export_json(heatmap.active_heatmap(context), self.filepath)
 
 
 CLASSES = (VRMOCAP_OT_benchmark, VRMOCAP_OT_run_compare, VRMOCAP_OT_import_ground_truth, VRMOCAP_OT_compare,

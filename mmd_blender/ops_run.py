@@ -19,12 +19,8 @@ from .properties import RUN_DEVICE_ITEMS
 _RUN_OPTIONS = ("steps", "seed", "overlap", "device")
 
 
-class VRMOCAP_OT_run(bpy.types.Operator):
-    """Reconstruct a full-body SMPL animation from the active tracking take (Esc cancels)"""
-
-    bl_idname = "vrmocap.run"
-    bl_label = "Run MMD"
-    bl_options = {"REGISTER", "UNDO"}
+class RunOptions:
+    """The options of a model run (a mixin: Run MMD and Run MMD and Compare share them)."""
 
     take: bpy.props.StringProperty(name="Take", description="Take collection (default: the active take)")
     steps: bpy.props.IntProperty(name="Steps", default=0, min=0, description="Diffusion steps (0: model default)")
@@ -32,6 +28,14 @@ class VRMOCAP_OT_run(bpy.types.Operator):
     overlap: bpy.props.IntProperty(name="Window Overlap", default=-1, min=-1,
                                    description="Frames shared by consecutive windows (-1: model default)")
     device: bpy.props.EnumProperty(name="Device", items=RUN_DEVICE_ITEMS, default="PREFS")
+
+
+class VRMOCAP_OT_run(RunOptions, bpy.types.Operator):
+    """Reconstruct a full-body SMPL animation from the active tracking take (Esc cancels)"""
+
+    bl_idname = "vrmocap.run"
+    bl_label = "Run MMD"
+    bl_options = {"REGISTER", "UNDO"}
 
     _job = None  # jobs.Job while running (a plain attribute: annotations here would be read as properties)
     _timer = None
