@@ -41,8 +41,7 @@ import numpy as np
 from ..errors import TrackingFormatError
 from ..textfile import TextFile, open_text
 from ..mocap import bvh as bvh_mod
-from ..geom.rotations_np import (axis_rotation, euler_to_matrix, matrix_to_euler, matrix_to_quat, quat_slerp,
-                           quat_to_matrix)
+from ..geom.rotations_np import matrix_to_euler, matrix_to_quat, quat_to_matrix
 
 DEVICES: tuple[str, ...] = ("head", "left", "right")
 

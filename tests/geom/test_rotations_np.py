@@ -194,7 +194,7 @@ def test_project_to_rotation_nearest_proper_rotation_and_residual():
 
 
 def test_callers_use_the_one_implementation():
-    for name in ("axis_rotation", "euler_to_matrix", "matrix_to_quat", "quat_slerp", "quat_to_matrix"):
+    for name in ("matrix_to_euler", "matrix_to_quat", "quat_to_matrix"):
         assert getattr(tf, name) is getattr(N, name)
     for name in ("axis_rotation", "matrix_to_quat", "quat_to_matrix", "project_to_rotation"):
         assert getattr(TR, name) is getattr(N, name)

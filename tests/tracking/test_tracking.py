@@ -13,6 +13,7 @@ from model.errors import InputError
 from model.geom import rotations as R
 from model.body import skeleton
 from model.tracking import recording as T
+from model.geom.rotations_np import axis_rotation, matrix_to_quat
 from model.tracking import formats as tf
 from model.body.features import sparse_from_globals
 from helpers import DATA as TESTS_DATA, ROOT
@@ -117,8 +118,8 @@ def test_conventions_map_axes():
 
 def test_offset_presets_give_smpl_joint_frames():
     # an upright HMD / controllers held forward by a subject facing world -Y (canonical device frame Rz(180))
-    dev = tf.axis_rotation("z", 180.0)
-    root = tf.axis_rotation("x", 90.0)  # SMPL rest orientation facing -Y
+    dev = axis_rotation("z", 180.0)
+    root = axis_rotation("x", 90.0)  # SMPL rest orientation facing -Y
     for name in ("quest", "index"):
         off = T.offset_preset(name)
         assert np.allclose(dev @ off.head[:3, :3], root)
@@ -127,10 +128,10 @@ def test_offset_presets_give_smpl_joint_frames():
             o = getattr(off, side)
             # with the preset's pitch undone the wrist is the thumb-up, forearm-forward pose
             pitch = 45.0 if name == "quest" else 0.0
-            held = dev @ tf.axis_rotation("x", pitch) @ o[:3, :3]
-            expect = root @ tf.axis_rotation("z", -90.0 * sign) @ tf.axis_rotation("y", -90.0 * sign)
+            held = dev @ axis_rotation("x", pitch) @ o[:3, :3]
+            expect = root @ axis_rotation("z", -90.0 * sign) @ axis_rotation("y", -90.0 * sign)
             assert np.allclose(held, expect, atol=1e-12)
-            t_n = tf.axis_rotation("x", pitch) @ o[:3, 3]
+            t_n = axis_rotation("x", pitch) @ o[:3, 3]
             assert t_n[1] < 0  # wrist behind the device along the forearm
     assert np.allclose(T.offset_preset("none").left, np.eye(4))
     with pytest.raises(ValueError):
@@ -448,7 +449,7 @@ def test_variable_rate_gaps_frozen_and_duplicates(tmp_path):
     c, k = T.convention_basis("unity")
     for d, m in zip(tf.DEVICES, joints):
         r = c.T @ m[:, :3, :3] @ k.T
-        poses[d] = [(m[:, :3, 3] @ c) * 100.0, tf.matrix_to_quat(r)]
+        poses[d] = [(m[:, :3, 3] @ c) * 100.0, matrix_to_quat(r)]
     gap = (t > 6.0) & (t < 6.5)
     poses["left"][0][gap] = np.nan  # lost tracking: NaN rows
     poses["left"][1][gap] = np.nan
@@ -507,7 +508,7 @@ def test_calibrate_from_tpose_recovers_joints():
 
     def rand_off(head: bool) -> np.ndarray:
         if head:  # HMD pitched on the face (the heading is taken from its forward axis)
-            rot = T._HEAD_AXES @ tf.axis_rotation("x", 8.0)
+            rot = T._HEAD_AXES @ axis_rotation("x", 8.0)
         else:
             aa = torch.from_numpy(rng.normal(size=3))
             rot = R.axis_angle_to_matrix(aa).numpy()
@@ -524,7 +525,7 @@ def test_calibrate_from_tpose_recovers_joints():
     off = T.calibrate_from_tpose(raw, 0, head_offset=head_offset)
     assert not off.notes, off.notes
     cal = T.apply_offsets(raw, off)
-    root = tf.axis_rotation("z", math.degrees(1.0 + 0.0)) @ tf.axis_rotation("x", 90.0)
+    root = axis_rotation("z", math.degrees(1.0 + 0.0)) @ axis_rotation("x", 90.0)
     for d in tf.DEVICES:
         assert np.allclose(cal.device(d)[0, :3, :3], root, atol=1e-9)  # rest orientation at the T-pose
     truth = T.tracking_from_matrices(t, *joints)
