@@ -67,7 +67,8 @@ def agrol_config(**overrides) -> ModelConfig:
 # inside the kernels) and one matmul for both out_projs and their sum; float32 or bf16 autocast. On
 # CUDA with mamba_ssm: its fused selective_scan_fn, one call per direction. The one switch is
 # per model: ModelConfig.fused (constructor) or fused_inference(model, False) (temporarily) selects the
-# plain-torch forward (the training path).
+# plain forward (the training path: torch ops, with the compiled scan and conv + SiLU under autograd on
+# the CPU unless scan_path is "torch" or "reference").
 
 
 @contextlib.contextmanager
@@ -226,14 +227,21 @@ class MambaLayer(nn.Module):
         return self.out_proj(torch.stack(ys))
 
     def _forward_plain(self, u: Tensor) -> Tensor:
-        """The reference forward in torch ops (autograd, any device, any scan path)."""
+        """The training forward (autograd, any device, any scan path), in torch ops except for the scan
+        path's kernels and, on the CPU with a kernel scan path, the conv + SiLU (scan_cpu.conv_silu_train:
+        the same values to float rounding without the permute/pad copies; the torch code is the reference).
+        """
         G, B, L, _ = u.shape
         E, N, R = self.E, self.N, self.R
         xz = self.in_proj(u)                                        # (G, B, L, 2E)
         x, z = xz[..., :E], xz[..., E:]
-        x = x.permute(1, 0, 3, 2).reshape(B, G * E, L)              # depthwise causal conv over time
-        x = F.conv1d(F.pad(x, (self.conv_weight.shape[-1] - 1, 0)), self.conv_weight, self.conv_bias, groups=G * E)
-        x = F.silu(x).reshape(B, G, E, L).permute(1, 0, 3, 2)       # (G, B, L, E)
+        if (u.device.type == "cpu" and self.scan_path in ("auto", "fast", "kernel")
+                and scan_cpu.conv_train_usable(xz, self.conv_weight, self.conv_bias)):
+            x = scan_cpu.conv_silu_train(xz, E, self.conv_weight, self.conv_bias)  # (G, B, L, E) float32
+        else:
+            x = x.permute(1, 0, 3, 2).reshape(B, G * E, L)          # depthwise causal conv over time
+            x = F.conv1d(F.pad(x, (self.conv_weight.shape[-1] - 1, 0)), self.conv_weight, self.conv_bias, groups=G * E)
+            x = F.silu(x).reshape(B, G, E, L).permute(1, 0, 3, 2)   # (G, B, L, E)
         dbc = self.x_proj(x)                                        # (G, B, L, R + 2N)
         delta = F.softplus(self.dt_proj(dbc[..., :R]))              # (G, B, L, E)
         Bm, Cm = dbc[..., R:R + N], dbc[..., R + N:]

@@ -41,7 +41,8 @@ def selective_scan(x: Tensor, delta: Tensor, A: Tensor, Bm: Tensor, Cm: Tensor, 
     if path == "auto":
         path = "cuda" if (x.is_cuda and mamba_ssm_available()) else "fast"
     if path == "fast":
-        if x.device.type == "cpu" and x.dtype != torch.float32:  # bf16 autocast: the scan itself stays fp32
+        if x.device.type == "cpu" and any(t.dtype != torch.float32 for t in (x, delta, Bm, Cm)):
+            # bf16 autocast: the scan itself stays fp32 (delta / B / C can be bf16 while x is fp32)
             y = selective_scan(*(t.float() for t in (x, delta, A, Bm, Cm)), D=None if D is None else D.float(),
                                path="fast")
             return y.to(x.dtype)

@@ -6,7 +6,8 @@ in memory traffic for (L, B, E, N) intermediates). In C the state of a block of 
 cache for the whole sequence. When no compiler is available (e.g. inside a user's Blender), callers
 fall back to the pure-torch path; the result is the same to float rounding.
 
-Besides the scan with its backward (KernelScan), the library holds the no-grad inference kernels that
+Besides the scan with its backward (KernelScan) and the training conv + SiLU with its backward
+(KernelConvSiLU, via conv_silu_train), the library holds the no-grad inference kernels that
 network.py's fast path runs for a whole Mamba module: module_pre (residual + RMSNorm of every
 direction), conv_silu (depthwise causal conv + SiLU) and scan_fused (dt_proj + softplus, scan, D skip,
 SiLU(z) gate), float32 or bfloat16 in and out.
@@ -33,6 +34,7 @@ _lib: ctypes.CDLL | None = None
 _failed: str | None = None
 MAX_STATE = 64
 _EB = 32  # channels per work item, as in scan_kernel.c
+_KMAX = 16  # conv taps of the training conv kernels (KMAX in scan_kernel.c)
 
 
 def _cache_dir() -> Path:
@@ -96,8 +98,10 @@ def load() -> ctypes.CDLL | None:
         lib.mamba_conv_silu.argtypes = [p, n, p, p, p] + [n] * 7
         lib.mamba_scan_fused.argtypes = [p, p, n, n, p, p, p, p, p, n, p] + [n] * 10
         lib.mamba_module_pre.argtypes = [p, n, n, n, p, n, n, n, p, p, ctypes.c_float, p, p] + [n] * 6
+        lib.mamba_conv_silu_fwd_train.argtypes = [p, n, p, p, p] + [n] * 5
+        lib.mamba_conv_silu_bwd.argtypes = [p, n] + [p] * 4 + [n] + [p] * 3 + [n] * 5
         for fn in (lib.scan_forward, lib.scan_backward, lib.mamba_conv_silu, lib.mamba_scan_fused,
-                   lib.mamba_module_pre):
+                   lib.mamba_module_pre, lib.mamba_conv_silu_fwd_train, lib.mamba_conv_silu_bwd):
             fn.restype = None
         _lib = lib
         return lib
@@ -151,6 +155,84 @@ class KernelScan(torch.autograd.Function):
 def usable_for(x: Tensor, A: Tensor) -> bool:
     return (x.device.type == "cpu" and x.dtype == torch.float32 and A.shape[-1] <= MAX_STATE
             and available())
+
+
+def _rows(x: Tensor) -> tuple[Tensor, int]:
+    """(x, row stride) for a (G, B, L, W) tensor as the conv kernels read it: channels contiguous, rows
+    a fixed stride apart, each sample L rows (a contiguous tensor or a column slice of one qualifies
+    as it is); anything else as a contiguous copy."""
+    G, B, L, W = x.shape
+    sx = x.stride(2)
+    want = (B * L * sx, L * sx, sx, 1)
+    if sx >= W and all(n == 1 or s == w for n, s, w in zip(x.shape, x.stride(), want)):
+        return x, sx
+    return x.contiguous(), W
+
+
+class KernelConvSiLU(torch.autograd.Function):
+    """y = SiLU(depthwise causal conv(x) + bias) for x = src[..., :E] on CPU float32 with the compiled
+    kernel: the training twin of conv_silu. src (G, B, L, W >= E), e.g. the whole in_proj output xz,
+    read in place through its row stride (see _rows); weight (G*E, K); bias (G*E,) -> y (G, B, L, E).
+
+    Why: the torch path permutes x to (B, G*E, L), pads it and permutes the result back (copies each
+    way, forward and backward) around a conv whose backward is a general convolution_backward, and
+    autograd zero-fills a (G, B, L, 2E) gradient for the slice xz[..., :E]. Here x is read in place
+    and one backward pass writes the gradient of all of src (zeros past column E). The
+    pre-activation is recomputed in backward from the saved src instead of stored: for float32, src
+    is xz itself, whose memory autograd keeps for SiLU(z) anyway, so no (G, B, L, E) tensor is kept.
+    """
+
+    @staticmethod
+    def forward(ctx, src: Tensor, E: int, weight: Tensor, bias: Tensor) -> Tensor:
+        G, B, L, _ = src.shape
+        src, sx = _rows(src)
+        w, b = weight.contiguous(), bias.contiguous()
+        y = torch.empty(G, B, L, E)
+        load().mamba_conv_silu_fwd_train(_ptr(src), sx, _ptr(w), _ptr(b), _ptr(y), G, B, L, E, w.shape[1])
+        ctx.save_for_backward(src, w, b)
+        ctx.sx, ctx.E = sx, E
+        return y
+
+    @staticmethod
+    def backward(ctx, gy: Tensor):
+        src, w, b = ctx.saved_tensors
+        G, B, L, W = src.shape
+        E, K = ctx.E, w.shape[1]
+        gy = gy.contiguous()
+        gsrc, gw, gb = torch.empty(G, B, L, W), torch.empty_like(w), torch.empty_like(b)
+        part = torch.empty(G * B, E, K + 1)  # per-sample sums of gw, gbias: reduced in a fixed order
+        load().mamba_conv_silu_bwd(_ptr(src), ctx.sx, _ptr(w), _ptr(b), _ptr(gy), _ptr(gsrc), W, _ptr(gw), _ptr(gb),
+                                   _ptr(part), G, B, L, E, K)
+        return gsrc, None, gw, gb
+
+
+def _cpu_autocast_on() -> bool:
+    try:
+        return torch.is_autocast_enabled("cpu")
+    except TypeError:  # torch < 2.4
+        return torch.is_autocast_cpu_enabled()
+
+
+def conv_train_usable(xz: Tensor, weight: Tensor, bias: Tensor) -> bool:
+    """conv_silu_train can run: CPU, float32 weight and bias, at most KMAX taps, xz float32 (or any float
+    dtype under CPU autocast: it is cast to float32 inside), kernel built."""
+    return (xz.device.type == "cpu" and weight.shape[-1] <= _KMAX
+            and all(t.device.type == "cpu" and t.dtype == torch.float32 for t in (weight, bias))
+            and (xz.dtype == torch.float32 or (xz.is_floating_point() and _cpu_autocast_on()))
+            and available())
+
+
+def conv_silu_train(xz: Tensor, E: int, weight: Tensor, bias: Tensor) -> Tensor:
+    """SiLU(depthwise causal conv) of x = xz[..., :E] with autograd, (G, B, L, 2E) -> (G, B, L, E) float32:
+    F.conv1d over time with left pad K-1, weight (G*E, 1, K), bias (G*E,), through KernelConvSiLU.
+
+    A non-float32 xz (bf16 under CPU autocast) has its x cast to float32 first; autograd takes the
+    gradient back through the cast. Check conv_train_usable first.
+    """
+    w = weight.reshape(weight.shape[0], -1)                      # (G*E, K)
+    if xz.dtype == torch.float32:
+        return KernelConvSiLU.apply(xz, E, w, bias)              # x read in place; the gradient is xz's
+    return KernelConvSiLU.apply(xz[..., :E].float(), E, w, bias)
 
 
 _IO_DTYPES = (torch.float32, torch.bfloat16)

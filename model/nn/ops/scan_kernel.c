@@ -14,6 +14,10 @@
  * scans backwards in time; gradients of B and C, which sum over channels, are accumulated per block
  * and reduced afterwards so no two threads write one place.
  *
+ * mamba_conv_silu_fwd_train / mamba_conv_silu_bwd are the training (autograd) depthwise causal conv +
+ * SiLU of the Mamba layer, float32: x read in place from the in_proj output, the pre-activation
+ * recomputed in the backward, the weight and bias gradients reduced over samples in a fixed order.
+ *
  * mamba_conv_silu, mamba_scan_fused and mamba_module_pre are the inference (no-grad) kernels of a
  * Mamba module, for G directions side by side ((G*B) samples, sample s in group s / B): the pre-norm
  * of the residual stream for every direction in one pass; depthwise causal conv + SiLU read straight
@@ -359,6 +363,148 @@ void scan_backward(const float *x, const float *delta, const float *A, const flo
                 }
                 gB[b * L * N + i] = sb;
                 gC[b * L * N + i] = sc;
+            }
+        }
+    }
+}
+
+/* ------------------------------------------------------------------- conv + SiLU, training pair */
+
+/* The autograd twin of mamba_conv_silu (below): float32, causal only (the training path flips the
+ * time-reversed direction before the layer), with a backward:
+ *   p_t[e] = bias[e] + sum_k w[e][k] x_{t-(K-1)+k}[e]    (x_{<0} = 0: F.conv1d with left pad K-1)
+ *   y_t[e] = SiLU(p_t[e])
+ * x: (G*B, L, E) rows sx apart (the first E channels of the in_proj output, sx = 2E: read in place,
+ * no permute or pad copies); w (G*E, K), bias (G*E); y, gy: (G*B, L, E) contiguous; gx rows sgx
+ * apart (the gradient of all of xz). Work items are (sample, block of up to EB channels), handed out
+ * dynamically; the channel loop is outermost in a time step, so each value's taps stay in registers.
+ * The backward recomputes p from x (K multiply-adds per value) instead of the forward storing it:
+ * one (G, B, L, E) float32 tensor fewer kept alive per layer until backward, for less work than
+ * writing and reading it back. It walks time backwards, so that
+ *   gx_t = sum_k w[k] gp_{t+(K-1)-k},   gp = gy SiLU'(p), gp_{>=L} = 0
+ * is complete at step t from a ring of the last K rows of gp. gw and gbias sum over samples: each
+ * item writes its sums over time to part (G*B, E, K+1) (K taps, then the bias) and they are reduced
+ * over b in a fixed order afterwards: the same bits for any thread count or schedule. */
+#define KMAX 16  /* taps held on the stack (scan_cpu checks K <= KMAX) */
+
+/* A block's taps transposed to wT[k][e] and its bias, e < ne. */
+static inline __attribute__((always_inline)) void
+conv_taps(const float *restrict w, const float *restrict bias, long K, long ne, float *restrict wT,
+          float *restrict bv) {
+    for (long e = 0; e < ne; e++) {
+        bv[e] = bias[e];
+        for (long k = 0; k < K; k++) wT[k * EB + e] = w[e * K + k];
+    }
+}
+
+/* xr[k] = row t - (K-1) + k of x (rows sx apart), or the zero row before the sequence starts. */
+static inline __attribute__((always_inline)) void
+conv_rows(const float *x, long sx, long t, long K, const float *zero, const float **xr) {
+    for (long k = 0; k < K; k++) {
+        long src = t - (K - 1) + k;
+        xr[k] = src >= 0 ? x + src * sx : zero;
+    }
+}
+
+/* One (sample, channel block); x, y at the block's first channel of the sample's row 0. Called with
+ * compile-time NE = EB and K = 4 where they apply, so that the tap loops unroll and each channel's
+ * values stay in registers (one pass over the channels per time step). */
+static inline __attribute__((always_inline)) void
+conv_fwd_block(const float *x, long sx, const float *w, const float *bias, float *restrict y, long L, long E,
+               long NE, long K) {
+    float wT[KMAX * EB], bv[EB], zero[EB] = {0};
+    const float *xr[KMAX];
+    conv_taps(w, bias, K, NE, wT, bv);
+    for (long t = 0; t < L; t++) {
+        conv_rows(x, sx, t, K, zero, xr);
+        float *restrict yt = y + t * E;
+#pragma omp simd
+        for (long e = 0; e < NE; e++) {
+            float p = bv[e];
+            for (long k = 0; k < K; k++) p += wT[k * EB + e] * xr[k][e];
+            yt[e] = silu(p);
+        }
+    }
+}
+
+static inline __attribute__((always_inline)) void
+conv_bwd_block(const float *x, long sx, const float *w, const float *bias, const float *restrict gy,
+               float *restrict gx, long sgx, float *restrict part, long L, long E, long NE, long K) {
+    float wT[KMAX * EB], bv[EB], zero[EB] = {0}, gb[EB] = {0}, gw[KMAX * EB]; /* gw [k][e] */
+    float ring[KMAX * EB];  /* gp_t in row t % K; rows of t >= L are never written: gp_{>=L} = 0 */
+    const float *xr[KMAX], *gq[KMAX];
+    conv_taps(w, bias, K, NE, wT, bv);
+    for (long i = 0; i < K * EB; i++) ring[i] = gw[i] = 0.0f;
+    for (long t = L - 1; t >= 0; t--) {
+        conv_rows(x, sx, t, K, zero, xr);
+        float *gp = ring + (t % K) * EB;
+        for (long k = 0; k < K - 1; k++) gq[k] = ring + ((t + K - 1 - k) % K) * EB;  /* gp_{t+(K-1)-k} */
+        const float *restrict gyt = gy + t * E;
+        float *restrict gxt = gx + t * sgx;
+#pragma omp simd  /* gp and the gq rows are different rows of the ring */
+        for (long e = 0; e < NE; e++) {
+            float p = bv[e];
+            for (long k = 0; k < K; k++) p += wT[k * EB + e] * xr[k][e];
+            float sg = 1.0f / (1.0f + exp_fast(-p));
+            float g = gyt[e] * sg * (1.0f + p * (1.0f - sg));     /* gp = gy SiLU'(p) */
+            gp[e] = g;
+            gb[e] += g;
+            for (long k = 0; k < K; k++) gw[k * EB + e] += g * xr[k][e];
+            float s = wT[(K - 1) * EB + e] * g;
+            for (long k = 0; k < K - 1; k++) s += wT[k * EB + e] * gq[k][e];
+            gxt[e] = s;
+        }
+    }
+    for (long e = 0; e < NE; e++) {
+        for (long k = 0; k < K; k++) part[e * (K + 1) + k] = gw[k * EB + e];
+        part[e * (K + 1) + K] = gb[e];
+    }
+}
+
+/* BLOCK(args..., NE, K) with compile-time NE and K where the shape allows. */
+#define CONV_DISPATCH(BLOCK, ne, K, ...)                                                                      \
+    do {                                                                                                      \
+        if ((K) == 4 && (ne) == EB) BLOCK(__VA_ARGS__, EB, 4);                                                \
+        else if ((K) == 4) BLOCK(__VA_ARGS__, ne, 4);                                                         \
+        else BLOCK(__VA_ARGS__, ne, K);                                                                       \
+    } while (0)
+
+void mamba_conv_silu_fwd_train(const float *x, long sx, const float *w, const float *bias, float *y,
+                               long G, long B, long L, long E, long K) {
+    long nblk = num_blocks(E);
+#pragma omp parallel for schedule(dynamic, 2)
+    for (long item = 0; item < G * B * nblk; item++) {
+        long s = item / nblk, e0 = (item % nblk) * EB, ne = E - e0 < EB ? E - e0 : EB, c = (s / B) * E + e0;
+        CONV_DISPATCH(conv_fwd_block, ne, K, x + s * L * sx + e0, sx, w + c * K, bias + c, y + s * L * E + e0, L, E);
+    }
+}
+
+/* gy (G*B, L, E) -> gx, gw (G*E, K), gbias (G*E); part: scratch (G*B, E, K+1). gx: (G*B, L, sgx), sgx >= E,
+ * its columns E.. set to 0: with sgx = 2E it is the whole gradient of the in_proj output xz (z's part
+ * comes separately), so autograd needs no zero-filled slice_backward for x. */
+void mamba_conv_silu_bwd(const float *x, long sx, const float *w, const float *bias, const float *gy, float *gx,
+                         long sgx, float *gw, float *gbias, float *part, long G, long B, long L, long E, long K) {
+    long nblk = num_blocks(E);
+#pragma omp parallel
+    {
+        if (sgx > E) {  /* columns apart from the items' */
+#pragma omp for schedule(static) nowait
+            for (long r = 0; r < G * B * L; r++) memset(gx + r * sgx + E, 0, sizeof(float) * (sgx - E));
+        }
+#pragma omp for schedule(dynamic, 2)
+        for (long item = 0; item < G * B * nblk; item++) {
+            long s = item / nblk, e0 = (item % nblk) * EB, ne = E - e0 < EB ? E - e0 : EB, c = (s / B) * E + e0;
+            CONV_DISPATCH(conv_bwd_block, ne, K, x + s * L * sx + e0, sx, w + c * K, bias + c, gy + s * L * E + e0,
+                          gx + s * L * sgx + e0, sgx, part + (s * E + e0) * (K + 1), L, E);
+        }
+#pragma omp for schedule(static)  /* after the items' barrier: every part written */
+        for (long c = 0; c < G * E; c++) {  /* channel c = g * E + e: its group's samples, b = 0..B-1 */
+            long g = c / E, e = c % E;
+            for (long j = 0; j <= K; j++) {
+                float sum = 0.0f;
+                for (long b = 0; b < B; b++) sum += part[((g * B + b) * E + e) * (K + 1) + j];
+                if (j < K) gw[c * K + j] = sum;
+                else gbias[c] = sum;
             }
         }
     }
