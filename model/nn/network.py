@@ -243,8 +243,8 @@ class MambaLayer(nn.Module):
             x = F.conv1d(F.pad(x, (self.conv_weight.shape[-1] - 1, 0)), self.conv_weight, self.conv_bias, groups=G * E)
             x = F.silu(x).reshape(B, G, E, L).permute(1, 0, 3, 2)   # (G, B, L, E)
         dbc = self.x_proj(x)                                        # (G, B, L, R + 2N)
-        delta = F.softplus(self.dt_proj(dbc[..., :R]))              # (G, B, L, E)
-        Bm, Cm = dbc[..., R:R + N], dbc[..., R + N:]
+        dt, Bm, Cm = dbc.split([R, N, N], dim=-1)                  # split, not slices: no zero-filled grads
+        delta = F.softplus(self.dt_proj(dt))                        # (G, B, L, E)
         A = -torch.exp(self.A_log)                                  # (G, E, N)
         y = selective_scan(
             x.reshape(G * B, L, E), delta.reshape(G * B, L, E),
@@ -277,12 +277,14 @@ class MambaModule(nn.Module):
         hg = h.unsqueeze(0) + e                                               # (G, B, L, d)
         rg = hg if r is None else r.unsqueeze(0) + hg
         x = self.norm(rg)
-        if self.G == 2:
-            x = torch.stack([x[0], x[1].flip(1)])
+        if self.G == 2:  # unbind, not indexing: its backward stacks the grads instead of zero-filling
+            x0, x1 = x.unbind(0)
+            x = torch.stack([x0, x1.flip(1)])
         y = self.mixer(x)
         if self.G == 2:
-            return y[0] + y[1].flip(1), rg[0] + rg[1]
-        return y[0], rg[0]
+            (y0, y1), (r0, r1) = y.unbind(0), rg.unbind(0)
+            return y0 + y1.flip(1), r0 + r1
+        return y.squeeze(0), rg.squeeze(0)
 
     def _forward_fused_cpu(self, h: Tensor, r: Tensor | None, e: Tensor) -> tuple[Tensor, Tensor]:
         """forward() without autograd through the compiled kernels: fewer passes, no flips.
