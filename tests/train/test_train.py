@@ -30,6 +30,9 @@ def test_train_resume_export(tmp_path, samples_dir):
     assert torch.isfinite(res.local_rot).all()
     exported = train.export_checkpoint(out, tmp_path / "again.safetensors")
     assert read_info(exported)["meta"]["steps"] == 5
+    from model.train import fit
+    report = fit.fit_report(out, windows=4)  # train vs val windows of the checkpoint
+    assert report["step"] == 5 and all(report[s]["mpjpe"] > 0 for s in ("train", "val"))
     # a later session without the checkpoint resumes from the committed weights: config, normalisation
     # and step count come from the file, the optimiser restarts
     out2 = tmp_path / "run2"
