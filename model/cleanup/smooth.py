@@ -4,8 +4,8 @@ Each joint's local rotation becomes a sign-continuous quaternion track, filtered
 symmetric Gaussian kernel (no lag: the filter is applied forwards and backwards at once) and
 renormalised; the root translation gets the same kernel. ``sigma_s`` is the kernel's standard deviation
 in seconds: 0.03 s (``DEFAULT_SIGMA_S``, the documented setting; the gain halves at about 6 Hz) removes
-frame-to-frame jitter and keeps steps, waves and turns (bundled sample, default cleanup: jitter -82 %,
-MPJPE +0.03 cm, wrists within 1 cm of the controllers; 0.05 s: -85 %, +0.14 cm, 1.7 cm). The ends
+frame-to-frame jitter and keeps steps, waves and turns (bundled sample and weights, default cleanup:
+jitter -80 %, MPJPE +0.04 cm, hands within 1 cm of the controllers; 0.05 s: -80 %, +0.15 cm, 1.7 cm). The ends
 are padded by reflection, so the first and last frames keep their values' trend.
 
 Run it before model/cleanup/clean.py: the pins (head, hands, feet) are then laid exactly on top of

@@ -100,11 +100,7 @@ def _fused_mode(x: Tensor, layer: "MambaLayer") -> str | None:
 
 def _cpu_autocast_dtype() -> torch.dtype:
     """bfloat16 inside CPU bf16 autocast (the in_proj matmul would cast to it anyway), else float32."""
-    try:
-        on, dtype = torch.is_autocast_enabled("cpu"), torch.get_autocast_dtype("cpu")
-    except (TypeError, AttributeError):  # torch < 2.4
-        on, dtype = torch.is_autocast_cpu_enabled(), torch.get_autocast_cpu_dtype()
-    return torch.bfloat16 if on and dtype == torch.bfloat16 else torch.float32
+    return torch.bfloat16 if scan_cpu.cpu_autocast_dtype() == torch.bfloat16 else torch.float32
 
 
 # ----------------------------------------------------------------------------- building pieces

@@ -10,31 +10,22 @@ regularisation does not.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import torch
 
 from ..nn.diffusion import Diffusion
-from ..nn.network import ModelConfig, build_denoiser
-from .loop import EMA, load_checkpoint, metric_windows, window_metrics
+from .loop import load_run, metric_windows, window_metrics
 
 
 def fit_report(run_dir: str | Path, windows: int = 128) -> dict:
     """{"step": n, "train": metrics, "val": metrics} of a run folder's latest checkpoint (raw weights)."""
     from ..corpus.dataset import read_splits
-    run_dir = Path(run_dir).expanduser()
-    info = json.loads((run_dir / "config.json").read_text())
-    cfg, args = ModelConfig.from_dict(info["config"]), info.get("args", {})
-    model = build_denoiser(cfg)
-    ema = EMA(model, 0.0)
-    step, mean, std, _ = load_checkpoint(run_dir / "checkpoint.safetensors", model, ema,
-                                         torch.optim.AdamW(model.parameters()))
-    datasets = [d for d in args.get("datasets", "bandai2").split(",") if d]
-    out: dict = {"run": str(run_dir), "step": step}
+    r = load_run(run_dir)
+    out: dict = {"run": str(run_dir), "step": r.step}
     for split in ("train", "val"):
-        batches = metric_windows(args["data"], read_splits(split, datasets), cfg.window, windows)
-        out[split] = window_metrics(model, Diffusion(), batches, mean, std, "cpu")
+        batches = metric_windows(r.args["data"], read_splits(split, r.datasets), r.config.window, windows)
+        out[split] = window_metrics(r.model, Diffusion(), batches, r.mean, r.std, "cpu")
     return out
 
 

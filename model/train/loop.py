@@ -13,6 +13,7 @@ import contextlib
 import json
 import math
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -239,9 +240,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--export", metavar="WEIGHTS", help="only export the best weights of --out's checkpoint to WEIGHTS")
+    ap.add_argument("--export-dtype", choices=("float32", "float16"), default="float32",
+                    help="tensor type of the exported file (float16: half the size, e.g. for assets/)")
     args = ap.parse_args(argv)
     if args.export:
-        print(f"exported {export_checkpoint(args.out, args.export)}")
+        print(f"exported {export_checkpoint(args.out, args.export, getattr(torch, args.export_dtype))}")
         return 0
 
     if not args.data:
@@ -383,22 +386,45 @@ def pick_final_weights(model, ema: EMA, diffusion: Diffusion, metric_batches, me
     return final.cpu(), choice
 
 
-def export_checkpoint(run_dir: str | Path, target: str | Path) -> Path:
-    """Export a run's latest checkpoint (e.g. while it is still training): raw or EMA, by validation MPJPE."""
-    from ..corpus.dataset import read_splits
-    run_dir = Path(run_dir)
+@dataclass
+class Run:
+    """A run folder's latest checkpoint, loaded: what export_checkpoint and model.train.fit start from."""
+
+    model: torch.nn.Module
+    ema: EMA
+    config: ModelConfig
+    args: dict
+    datasets: list[str]
+    step: int
+    mean: Tensor
+    std: Tensor
+    history: list
+
+
+def load_run(run_dir: str | Path) -> Run:
+    run_dir = Path(run_dir).expanduser()
     info = json.loads((run_dir / "config.json").read_text())
     cfg = ModelConfig.from_dict(info["config"])
     model = build_denoiser(cfg)
     ema = EMA(model, 0.0)
-    opt = torch.optim.AdamW(model.parameters())
-    step, mean, std, history = load_checkpoint(run_dir / "checkpoint.safetensors", model, ema, opt)
+    step, mean, std, history = load_checkpoint(run_dir / "checkpoint.safetensors", model, ema,
+                                               torch.optim.AdamW(model.parameters()))
     args = dict(info.get("args", {}))
     datasets = [d for d in args.get("datasets", "bandai2").split(",") if d]
-    batches = metric_windows(args["data"], read_splits("val", datasets), cfg.window, args.get("val_windows", 128))
-    model, choice = pick_final_weights(model, ema, Diffusion(), batches, mean, std, "cpu")
-    minutes = round(max([h.get("time", 0.0) for h in history] or [0.0]) / 60, 1)
-    return save_weights(target, model, cfg, mean, std, run_meta(args, datasets, step, minutes, choice))
+    return Run(model, ema, cfg, args, datasets, step, mean, std, history)
+
+
+def export_checkpoint(run_dir: str | Path, target: str | Path, dtype: torch.dtype = torch.float32) -> Path:
+    """Export a run's latest checkpoint (e.g. while it is still training): raw or EMA, by validation MPJPE."""
+    from ..corpus.dataset import read_splits
+    r = load_run(run_dir)
+    batches = metric_windows(r.args["data"], read_splits("val", r.datasets), r.config.window,
+                             r.args.get("val_windows", 128))
+    model, choice = pick_final_weights(r.model, r.ema, Diffusion(), batches, r.mean, r.std, "cpu")
+    minutes = round(max([h.get("time", 0.0) for h in r.history] or [0.0]) / 60, 1)
+    meta = {**run_meta(r.args, r.datasets, r.step, minutes, choice), "stored_dtype": str(dtype).replace("torch.", "")}
+    cfg, mean, std = r.config, r.mean, r.std
+    return save_weights(target, model, cfg, mean, std, meta, dtype=dtype)
 
 
 def metric_windows(data, stems, window: int, n: int) -> list[tuple[Tensor, Tensor]]:

@@ -206,11 +206,13 @@ class KernelConvSiLU(torch.autograd.Function):
         return gsrc, None, gw, gb
 
 
-def _cpu_autocast_on() -> bool:
+def cpu_autocast_dtype() -> torch.dtype | None:
+    """The CPU autocast dtype while CPU autocast is on, else None."""
     try:
-        return torch.is_autocast_enabled("cpu")
-    except TypeError:  # torch < 2.4
-        return torch.is_autocast_cpu_enabled()
+        on, dtype = torch.is_autocast_enabled("cpu"), torch.get_autocast_dtype("cpu")
+    except (TypeError, AttributeError):  # torch < 2.4
+        on, dtype = torch.is_autocast_cpu_enabled(), torch.get_autocast_cpu_dtype()
+    return dtype if on else None
 
 
 def conv_train_usable(xz: Tensor, weight: Tensor, bias: Tensor) -> bool:
@@ -218,7 +220,7 @@ def conv_train_usable(xz: Tensor, weight: Tensor, bias: Tensor) -> bool:
     dtype under CPU autocast: it is cast to float32 inside), kernel built."""
     return (xz.device.type == "cpu" and weight.shape[-1] <= _KMAX
             and all(t.device.type == "cpu" and t.dtype == torch.float32 for t in (weight, bias))
-            and (xz.dtype == torch.float32 or (xz.is_floating_point() and _cpu_autocast_on()))
+            and (xz.dtype == torch.float32 or (xz.is_floating_point() and cpu_autocast_dtype() is not None))
             and available())
 
 
