@@ -37,10 +37,14 @@ class Checkpoint:
 
 
 def save_weights(path: str | Path, model: torch.nn.Module, config: ModelConfig, mean: Tensor, std: Tensor,
-                 meta: dict | None = None) -> Path:
+                 meta: dict | None = None, dtype: torch.dtype | None = None) -> Path:
+    """Write NAME.safetensors + NAME.json. ``dtype`` (e.g. torch.float16, for the bundled file: half the
+    bytes) stores the network's floating-point tensors in it; loading copies them into float32 parameters.
+    The normalisation stays float32."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    tensors = {k: (v.to(dtype) if dtype is not None and v.is_floating_point() else v).detach().cpu().contiguous()
+               for k, v in model.state_dict().items()}
     tensors["norm.mean"] = mean.detach().cpu().float().contiguous()
     tensors["norm.std"] = std.detach().cpu().float().contiguous()
     info = {"config": config.to_dict(), "meta": meta or {}}

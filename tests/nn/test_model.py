@@ -163,6 +163,13 @@ def test_weights_round_trip(tmp_path):
         assert torch.equal(a, b), k
     rec = Reconstructor(p, device="cpu")
     assert rec.run(torch.zeros(5, 54), steps=1).local_rot.shape == (5, 22, 3, 3)
+    # float16 storage (the bundled file): half the bytes, float32 parameters after loading
+    h = save_weights(tmp_path / "h.safetensors", model, cfg, mean, std, dtype=torch.float16)
+    assert h.stat().st_size < 0.6 * p.stat().st_size
+    ck16 = load_weights(h)
+    assert torch.equal(ck16.mean, mean) and torch.equal(ck16.std, std)
+    for (k, a), (_, b) in zip(model.state_dict().items(), ck16.model.state_dict().items()):
+        assert b.dtype == a.dtype and torch.equal(b, a.to(torch.float16).to(a.dtype)), k
 
 
 @pytest.mark.slow
