@@ -37,6 +37,7 @@ import torch
 from ..body import features
 from ..body import skeleton
 from ..body.motion import Motion
+from ..body.canonical import turn_windows
 from ..geom.rotations import yaw_matrix
 from ..mocap.io import iter_motion_files, load_motion
 from ..paths import SPLITS_DIR
@@ -227,25 +228,6 @@ def load_split_motions(cache_dir: str | Path, split: str | Path | Sequence[str] 
 # ----------------------------------------------------------------------------------------------
 # window sampler
 
-def augment_batch(sparse: Tensor, pose6d: Tensor, yaw: Tensor, shift: Tensor) -> tuple[Tensor, Tensor]:
-    """Turn whole windows about world Z by `yaw` (B, 3, 3) and move them by `shift` (B, 3).
-
-    Global rotations (6D columns), positions and position velocities turn; rotational velocities
-    R(t-1)^T R(t) are yaw-invariant; of the pose only the root orientation (first 6 values) turns.
-    """
-    b, w = sparse.shape[:2]
-    yt = yaw.transpose(1, 2).to(sparse.dtype)
-
-    def turn(x: Tensor, k: int) -> Tensor:  # (B, W, 3k) of 3-vectors -> turned
-        return torch.bmm(x.reshape(b, w * k, 3), yt).reshape(b, w, 3 * k)
-
-    sp = torch.cat([turn(sparse[..., 0:18], 6), sparse[..., 18:36],
-                    (turn(sparse[..., 36:45], 3).reshape(b, w, 3, 3) + shift[:, None, None, :].to(sparse.dtype)).reshape(b, w, 9),
-                    turn(sparse[..., 45:54], 3)], dim=-1)
-    po = torch.cat([turn(pose6d[..., 0:6], 2), pose6d[..., 6:]], dim=-1)
-    return sp, po
-
-
 class WindowSampler:
     """Random training windows from the cached takes of a split.
 
@@ -254,7 +236,7 @@ class WindowSampler:
     split is equally likely to be sampled except within `window` frames of a take's ends; takes
     shorter than `window` are skipped (counted in `skipped_short`). With `augment`, each window gets
     a random yaw about world Z in [0, 2 pi) and a random horizontal shift in [-shift_range,
-    shift_range]^2 metres (see `augment_batch`). Iterating yields one epoch (len(self) batches).
+    shift_range]^2 metres (see `body.canonical.turn_windows`). Iterating yields one epoch (len(self) batches).
     """
 
     def __init__(self, cache_dir: str | Path, split: str | Path | Sequence[str] = "train", window: int = 96,
@@ -310,7 +292,7 @@ class WindowSampler:
             yaw = yaw_matrix(torch.rand(self.batch, generator=self.generator) * (2 * math.pi))
             shift = torch.zeros(self.batch, 3)
             shift[:, :2] = (torch.rand(self.batch, 2, generator=self.generator) * 2 - 1) * self.shift_range
-            sparse, pose = augment_batch(sparse, pose, yaw, shift)
+            sparse, pose = turn_windows(sparse, pose, yaw, shift)
         return sparse, pose
 
     def __iter__(self) -> Iterator[tuple[Tensor, Tensor]]:

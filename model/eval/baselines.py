@@ -29,6 +29,7 @@ from ..errors import InputError, OptionError
 from ..body import features
 from ..body import skeleton
 from ..body.motion import Motion
+from ..body.canonical import head_heading, heading
 from ..geom.rotations import matrix_to_quaternion, quaternion_to_matrix, sixd_to_matrix, yaw_matrix
 from ..geom.rotations_np import project_to_rotation
 
@@ -40,17 +41,6 @@ FORWARD = (0.0, 0.0, 1.0)  # a SMPL body (and its head joint) faces +Z in its ow
 
 def _male_rest() -> Tensor:
     return skeleton.rest_joints("male")
-
-
-def heading(rot: Tensor) -> Tensor:
-    """Yaw (radians, about world Z) of where a global rotation's +Z axis points: (..., 3, 3) -> (...)."""
-    f = rot[..., :, 2]
-    return torch.atan2(f[..., 1], f[..., 0])
-
-
-def head_heading(sparse: Tensor) -> Tensor:
-    """(N, 54) -> (N,) heading of the tracked head."""
-    return heading(sixd_to_matrix(sparse[..., 0:6]))
 
 
 def _finish(local_rot: Tensor, sparse: Tensor, fps: float, rest: Tensor) -> Motion:

@@ -18,6 +18,7 @@ from ..errors import InputError, OptionError, WeightsError
 from ..body import features
 from ..body.motion import Motion
 from ..body import skeleton
+from ..body.canonical import model_frame, pose_from_model_frame
 from .diffusion import Diffusion
 from .network import ModelConfig, build_denoiser, named_config
 from .weights import DEFAULT_WEIGHTS, Checkpoint, load_weights
@@ -127,10 +128,11 @@ class Reconstructor:
             if cancel is not None and cancel.is_set():
                 raise Cancelled()
             batch = starts[b0:b0 + batch_windows]
-            win = torch.stack([sparse[s:s + T] for s in batch]).to(self.device)
+            win, _, turn = model_frame(self.cfg.canonical, torch.stack([sparse[s:s + T] for s in batch]))
             noise = torch.stack([self._window_noise(seed, b0 + i, steps) for i in range(len(batch))], dim=1)
-            x0 = self.diffusion.sample(self.model, win, features.POSE_DIM, steps=steps, sampler=sampler, noise=noise)
-            pose = (x0 * self.std + self.mean).float().cpu()
+            x0 = self.diffusion.sample(self.model, win.to(self.device), features.POSE_DIM, steps=steps,
+                                       sampler=sampler, noise=noise)
+            pose = pose_from_model_frame((x0 * self.std + self.mean).float().cpu(), turn)
             for i, s in enumerate(batch):
                 w = ramp.clone()
                 if s == 0:

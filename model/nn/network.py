@@ -41,6 +41,7 @@ class ModelConfig:
     steps: int = 5                         # sampling steps
     scan_path: str = "auto"
     fused: bool = True                     # allow the fused no-grad inference forward (below)
+    canonical: bool = False                # inputs/outputs in each window's body-centred frame (body.canonical)
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":

@@ -23,13 +23,15 @@ from tqdm import tqdm
 from ..nn.diffusion import Diffusion
 from ..nn.network import ModelConfig, build_denoiser, count_parameters, named_config
 from ..nn.weights import LICENCE_NOTE, save_weights
+from ..body.canonical import model_frame, pose_from_model_frame
 
 Tensor = torch.Tensor
 
 
-def estimate_normalisation(sampler, batches: int = 64) -> tuple[Tensor, Tensor]:
-    """Mean/std of the 132-D pose over random training windows (std floored: some 6D entries barely move)."""
-    poses = torch.cat([sampler.sample()[1].reshape(-1, 132) for _ in range(batches)])
+def estimate_normalisation(sampler, batches: int = 64, canonical: bool = False) -> tuple[Tensor, Tensor]:
+    """Mean/std of the 132-D pose over random training windows, in the model's frame (std floored: some
+    6D entries barely move)."""
+    poses = torch.cat([model_frame(canonical, *sampler.sample())[1].reshape(-1, 132) for _ in range(batches)])
     return poses.mean(0), poses.std(0).clamp_min(1e-2)
 
 
@@ -112,6 +114,7 @@ def validation_loss(model, diffusion: Diffusion, batches: list[tuple[Tensor, Ten
     g = torch.Generator().manual_seed(1234)
     tot = 0.0
     for sparse, pose in batches:
+        sparse, pose, _ = model_frame(model.cfg.canonical, sparse, pose)
         x0 = ((pose - mean) / std).to(device)
         tot += diffusion.training_loss(model, x0, sparse.to(device), generator=g).item()
     model.train()
@@ -134,8 +137,9 @@ def window_metrics(model, diffusion: Diffusion, batches: list[tuple[Tensor, Tens
     g = torch.Generator().manual_seed(4321)
     err, rot, jit, n = 0.0, 0.0, 0.0, 0
     for sparse, pose in batches:
-        x0 = diffusion.sample(model, sparse.to(device), features.POSE_DIM, steps=steps, generator=g)
-        pred = (x0.float() * std.to(device) + mean.to(device)).cpu()
+        seen, _, turn = model_frame(model.cfg.canonical, sparse)
+        x0 = diffusion.sample(model, seen.to(device), features.POSE_DIM, steps=steps, generator=g)
+        pred = pose_from_model_frame((x0.float() * std.to(device) + mean.to(device)).cpu(), turn)
         head = features.head_position(sparse)
         for p6, g6, h in zip(pred, pose, head):
             pr, gr = features.pose_from_6d(p6), features.pose_from_6d(g6)
@@ -302,7 +306,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         ema = EMA(model, args.ema)
         step = 0
-        mean, std = estimate_normalisation(sampler)
+        mean, std = estimate_normalisation(sampler, canonical=cfg.canonical)
     mean_d, std_d = mean.to(device), std.to(device)
     aux = fk_loss(mean_d, std_d, args.fk_pos, args.fk_vel) if (args.fk_pos or args.fk_vel) else None
     g = torch.Generator().manual_seed(args.seed + step)
@@ -332,7 +336,7 @@ def main(argv: list[str] | None = None) -> int:
                 break
             for group in opt.param_groups:
                 group["lr"] = learning_rate(progress(), step - start_step, args.lr, args.warmup, args.schedule)
-            sparse, pose = sampler.sample()
+            sparse, pose, _ = model_frame(cfg.canonical, *sampler.sample())
             x0 = ((pose.to(device) - mean_d) / std_d)
             lv = train_step(model, opt, diffusion, x0, sparse.to(device), g, timesteps=args.timesteps,
                             sampler_steps=cfg.steps, spread=args.t_spread, aux=aux, bf16=args.bf16)

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from model.corpus import dataset as D
+from model.body.canonical import turn_windows
 from model.geom.rotations import yaw_matrix
 from model.body import features
 from model.body import skeleton
@@ -117,7 +118,7 @@ def test_augmentation_equals_features_of_the_turned_motion(cache):
     rest = skeleton.rest_joints("male", torch.float64)
     yaw = yaw_matrix(torch.tensor([1.234], dtype=torch.float64))
     shift = torch.tensor([[0.4, -0.7, 0.0]], dtype=torch.float64)
-    sp, po = D.augment_batch(torch.from_numpy(t["sparse"]).double()[None], torch.from_numpy(t["pose6d"]).double()[None],
+    sp, po = turn_windows(torch.from_numpy(t["sparse"]).double()[None], torch.from_numpy(t["pose6d"]).double()[None],
                              yaw, shift)
     turned = local.clone()
     turned[:, 0] = yaw[0] @ local[:, 0]

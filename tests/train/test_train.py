@@ -8,6 +8,7 @@ from model.corpus import dataset
 
 from model.train import loop as train
 from model.nn.inference import Reconstructor
+from model.nn.network import ModelConfig
 from model.nn.weights import read_info
 
 
@@ -84,17 +85,22 @@ def test_fk_loss_is_zero_at_the_target_and_pulls_towards_it():
     assert loss.item() > 0 and torch.isfinite(pred.grad).all() and pred.grad.abs().sum() > 0
 
 
-def test_window_metrics_of_a_perfect_denoiser_are_zero(tmp_path, samples_dir):
+@pytest.mark.parametrize("canonical", [False, True])
+def test_window_metrics_of_a_perfect_denoiser_are_zero(tmp_path, samples_dir, canonical):
+    from model.body.canonical import model_frame
     from model.nn.diffusion import Diffusion
     cache = tmp_path / "cache"
     dataset.build_cache(sorted(samples_dir.glob("*.bvh"))[:2], cache, progress=False)
     stems = [p.stem for p in (cache / "takes").glob("*.npz")]
     batches = train.metric_windows(cache, stems, window=32, n=32)
     sparse, pose = batches[0]
-    mean, std = pose.reshape(-1, 132).mean(0), pose.reshape(-1, 132).std(0).clamp_min(1e-2)
-    target = (pose - mean) / std
+    seen = model_frame(canonical, sparse, pose)[1]  # what a canonical model predicts: the body-centred pose
+    mean, std = seen.reshape(-1, 132).mean(0), seen.reshape(-1, 132).std(0).clamp_min(1e-2)
+    target = (seen - mean) / std
 
     class Perfect(torch.nn.Module):
+        cfg = ModelConfig(canonical=canonical)
+
         def forward(self, x, t, sp):
             return target
     m = train.window_metrics(Perfect(), Diffusion(), batches, mean, std, "cpu")
@@ -104,5 +110,7 @@ def test_window_metrics_of_a_perfect_denoiser_are_zero(tmp_path, samples_dir):
 
 
 class Zero(torch.nn.Module):
+    cfg = ModelConfig()
+
     def forward(self, x, t, sp):
         return torch.zeros_like(x)
