@@ -84,7 +84,7 @@ def read_info(path: str | Path) -> dict:
 # field: (type, smallest, largest) for the integer settings of a config in a weights file
 _INT_FIELDS = {"latent": (1, 4096), "window": (4, 4096), "d_state": (1, 1024), "expand": (1, 16),
                "d_conv": (1, 64), "mlp_layers": (0, 64), "steps": (1, 1000)}
-_BOOL_FIELDS = ("bidirectional", "spatial", "fused")
+_BOOL_FIELDS = ("bidirectional", "spatial", "fused", "canonical")
 
 
 def config_from_info(info: dict, path: str | Path = "weights") -> ModelConfig:

@@ -81,3 +81,27 @@ def test_heading_of_a_turned_head():
     rot = yaw_matrix(torch.tensor([0.7])) @ sixd_to_matrix(torch.tensor([[1.0, 0, 0, 0, 0, 1]]))
     f = rot[0, :, 2]
     assert math.isclose(float(canonical.heading(rot)[0]), math.atan2(float(f[1]), float(f[0])), abs_tol=1e-6)
+
+
+def test_the_frame_travels_with_the_weights_file(tmp_path):
+    import json
+
+    import pytest
+
+    from model.errors import WeightsError
+    from model.nn.network import build_denoiser, named_config
+    from model.nn.weights import load_weights, save_weights
+    cfg = named_config("mmd_tiny", canonical=True)
+    p = save_weights(tmp_path / "c.safetensors", build_denoiser(cfg), cfg, torch.zeros(132), torch.ones(132))
+    assert load_weights(p).config.canonical
+    assert Reconstructor(p, device="cpu").cfg.canonical
+    # a file written before the option existed has no such key: a world-frame model, as it was trained
+    old = named_config("mmd_tiny")
+    raw = old.to_dict()
+    raw.pop("canonical")
+    q = save_weights(tmp_path / "old.safetensors", build_denoiser(old), old, torch.zeros(132), torch.ones(132))
+    from model.nn.weights import config_from_info
+    assert not config_from_info({"config": raw}, q).canonical
+    with pytest.raises(WeightsError, match="canonical"):
+        config_from_info({"config": {**raw, "canonical": "yes"}}, q)
+    assert json.loads((tmp_path / "c.json").read_text())["config"]["canonical"] is True
