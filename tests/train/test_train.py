@@ -42,6 +42,15 @@ def test_train_resume_export(tmp_path, samples_dir):
     meta = read_info(out2 / "final.safetensors")["meta"]
     assert meta["steps"] == 7 and meta["init"] == str(out / "final.safetensors") and meta["cpu_hours"] >= 0
     assert read_info(out2 / "final.safetensors")["config"] == read_info(out / "final.safetensors")["config"]
+    # a model in the window frame trains, resumes and runs the same way; the frame is in its file
+    out3 = tmp_path / "run3"
+    canon = ["--config", "mmd_tiny", "--set", "canonical=true", "--data", str(cache), "--out", str(out3),
+             "--batch", "4", "--threads", "1", "--val-every", "2"]
+    assert train.main(canon + ["--steps", "2"]) == 0 and train.main(canon + ["--steps", "3"]) == 0
+    assert read_info(out3 / "final.safetensors")["config"]["canonical"] is True
+    assert read_info(out3 / "final.safetensors")["meta"]["steps"] == 3
+    rec3 = Reconstructor(out3 / "final.safetensors", device="cpu")
+    assert rec3.cfg.canonical and torch.isfinite(rec3.run(torch.zeros(20, 54), steps=2).local_rot).all()
 
 
 def test_learning_rate_warms_up_then_decays_to_the_floor():
