@@ -153,6 +153,11 @@ def window_metrics(model, diffusion: Diffusion, batches: list[tuple[Tensor, Tens
     return {"mpjpe": err / n, "mpjre": rot / n, "jitter": jit / n}
 
 
+def trained_seconds(history: list) -> float:
+    """Wall-clock seconds of training behind a run's history (all sessions; 0 for an empty history)."""
+    return max([h.get("time", 0.0) for h in history] or [0.0])
+
+
 def learning_rate(progress: float, step: int, peak: float, warmup: int, schedule: str, floor: float = 0.02) -> float:
     """Linear warm-up over `warmup` steps, then constant or cosine decay to floor*peak at progress 1."""
     w = min(1.0, (step + 1) / warmup) if warmup > 0 else 1.0
@@ -294,7 +299,7 @@ def main(argv: list[str] | None = None) -> int:
     if ckpt_path.exists():
         ema = EMA(model, args.ema)
         step, mean, std, history = load_checkpoint(ckpt_path, model, ema, opt)
-        elapsed0 = max([h.get("time", 0.0) for h in history] or [0.0])
+        elapsed0 = trained_seconds(history)
         print(f"resumed from {ckpt_path} at step {step} ({elapsed0 / 60:.1f} min trained)")
     elif init is not None:
         model.load_state_dict(init.model.state_dict())
@@ -365,7 +370,7 @@ def main(argv: list[str] | None = None) -> int:
     save_checkpoint(ckpt_path, model, ema, opt, step, mean, std, cfg, history)
     plot_history(history, out / "loss.png")
     final, choice = pick_final_weights(model, ema, diffusion, metric_batches, mean, std, device)
-    minutes = round(max(h.get("time", 0.0) for h in history) / 60, 1)
+    minutes = round(trained_seconds(history) / 60, 1)
     meta = {**run_meta(vars(args), datasets, step, minutes, choice), "device": device}
     path = save_weights(out / "final.safetensors", final, cfg, mean, std, meta)
     print(f"exported {path}")
@@ -425,10 +430,9 @@ def export_checkpoint(run_dir: str | Path, target: str | Path, dtype: torch.dtyp
     batches = metric_windows(r.args["data"], read_splits("val", r.datasets), r.config.window,
                              r.args.get("val_windows", 128))
     model, choice = pick_final_weights(r.model, r.ema, Diffusion(), batches, r.mean, r.std, "cpu")
-    minutes = round(max([h.get("time", 0.0) for h in r.history] or [0.0]) / 60, 1)
+    minutes = round(trained_seconds(r.history) / 60, 1)
     meta = {**run_meta(r.args, r.datasets, r.step, minutes, choice), "stored_dtype": str(dtype).replace("torch.", "")}
-    cfg, mean, std = r.config, r.mean, r.std
-    return save_weights(target, model, cfg, mean, std, meta, dtype=dtype)
+    return save_weights(target, model, r.config, r.mean, r.std, meta, dtype=dtype)
 
 
 def metric_windows(data, stems, window: int, n: int) -> list[tuple[Tensor, Tensor]]:
