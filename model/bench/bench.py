@@ -51,6 +51,7 @@ import torch
 from ..body import features
 from ..nn.ops import scan
 from ..nn.ops import scan_cpu
+from ..nn import network
 from ..nn.network import MambaLayer, ModelConfig, build_denoiser, count_parameters, named_config
 from ..paths import PACKAGE_DIR
 
@@ -370,9 +371,7 @@ def bf16_error(cfg: ModelConfig, device: str, steps: int, weights: Path | None =
 @contextlib.contextmanager
 def _plain_torch(model: torch.nn.Module) -> Iterator[None]:
     """Plain-torch MambaLayer forward (every matmul/conv visible to FlopCounterMode)."""
-    from ..nn import network
-
-    with network.fused_inference(model, False):
+    with network.fused_kernels(model, False):
         yield
 
 
@@ -450,11 +449,14 @@ def cuda_graph_latency(cfg: ModelConfig, steps: int, repeats: int, dtype: str) -
 def bench_train(configs: list[tuple[str, ModelConfig]], batch: int, repeats: int, warmup: int = 2,
                 device: str = "cpu") -> list[dict[str, Any]]:
     """Seconds per optimiser step of ``model.train``'s own step (train_step: sampler timesteps, FK losses,
-    AdamW, clipping) at ``batch`` windows, fp32 (today's path) against bf16 autocast, interleaved step by
-    step so both see the same machine load; plus how far one bf16 step's gradient is from fp32's."""
+    AdamW, clipping) at ``batch`` windows, interleaved step by step so every path sees the same machine
+    load: fp32 and bf16 autocast (what model.train runs: the fused training scan on the CPU), and bf16
+    with the fused kernels off (network.fused_kernels: the unfused step, dt_proj / softplus / gate as torch
+    ops around the compiled scan); plus how far one bf16 step's gradient is from fp32's."""
     from ..nn.diffusion import Diffusion
     from ..train.loop import fk_loss, train_step
 
+    paths = {"fp32": (False, True), "bf16": (True, True), "bf16_unfused": (True, False)}  # (bf16, fused)
     rows = []
     for name, cfg in configs:
         g = torch.Generator().manual_seed(0)
@@ -465,18 +467,20 @@ def bench_train(configs: list[tuple[str, ModelConfig]], batch: int, repeats: int
         aux = fk_loss(mean, std, 1.0, 0.1)
         diffusion = Diffusion()
         runs = {}
-        for path in ("fp32", "bf16"):
+        for path in paths:
             torch.manual_seed(0)
             model = build_denoiser(cfg).to(device).train()
             runs[path] = (model, torch.optim.AdamW(model.parameters(), lr=1e-4))
-        walls: dict[str, list[float]] = {"fp32": [], "bf16": []}
+        walls: dict[str, list[float]] = {p: [] for p in paths}
         for i in range(warmup + repeats):
             for path, (model, opt) in runs.items():
+                bf16, fused = paths[path]
                 gen = torch.Generator().manual_seed(i)
-                synchronize(device)
-                t0 = time.perf_counter()
-                train_step(model, opt, diffusion, x0, sparse, gen, aux=aux, bf16=path == "bf16")
-                synchronize(device)
+                with network.fused_kernels(model, fused):
+                    synchronize(device)
+                    t0 = time.perf_counter()
+                    train_step(model, opt, diffusion, x0, sparse, gen, aux=aux, bf16=bf16)
+                    synchronize(device)
                 if i >= warmup:
                     walls[path].append(time.perf_counter() - t0)
         grad = {}
@@ -490,9 +494,10 @@ def bench_train(configs: list[tuple[str, ModelConfig]], batch: int, repeats: int
             loss.backward()
             grad[path] = (float(loss.detach()), torch.cat([p.grad.flatten().float() for p in model.parameters()]))
         cos = float(torch.nn.functional.cosine_similarity(grad["fp32"][1], grad["bf16"][1], dim=0))
-        fp, bf = statistics.median(walls["fp32"]), statistics.median(walls["bf16"])
+        fp, bf, un = (statistics.median(walls[p]) for p in paths)
         rows.append({"config": name, "batch": batch, "repeats": repeats, "fp32_s_per_step": fp,
-                     "bf16_s_per_step": bf, "speedup_bf16": fp / bf, "grad_cosine_bf16_vs_fp32": cos,
+                     "bf16_s_per_step": bf, "bf16_unfused_s_per_step": un, "speedup_bf16": fp / bf,
+                     "speedup_fused": un / bf, "grad_cosine_bf16_vs_fp32": cos,
                      "loss_fp32": grad["fp32"][0], "loss_bf16": grad["bf16"][0]})
     return rows
 
@@ -806,10 +811,12 @@ def main(argv: list[str] | None = None) -> int:
         train_cfgs = [("mmd_small", second[1] if quick else named_config("mmd_small")), (main_name, main_cfg)]
         results["train"] = bench_train(train_cfgs, batch=2 if quick else 32, repeats=1 if quick else max(3, repeats),
                                        warmup=1 if quick else 2, device=device)
-        print("\n== train (s per optimiser step, model.train's step, interleaved fp32 / bf16 autocast)\n"
+        print("\n== train (s per optimiser step, model.train's step, interleaved fp32 / bf16 autocast / bf16 "
+              "without the fused kernels)\n"
               + table(results["train"], [("config", "config", "s"), ("batch", "batch", "d"),
                                          ("fp32_s_per_step", "fp32 s", ".3f"), ("bf16_s_per_step", "bf16 s", ".3f"),
-                                         ("speedup_bf16", "bf16 x", ".2f"),
+                                         ("bf16_unfused_s_per_step", "unfused s", ".3f"),
+                                         ("speedup_bf16", "bf16 x", ".2f"), ("speedup_fused", "fused x", ".2f"),
                                          ("grad_cosine_bf16_vs_fp32", "grad cos", ".4f")]), flush=True)
     lap("memory")
     if "memory" in sections:

@@ -59,22 +59,25 @@ def agrol_config(**overrides) -> ModelConfig:
     return ModelConfig(**base)
 
 
-# ----------------------------------------------------------------------------- inference fast path
+# ----------------------------------------------------------------------------- fused fast paths
 
 # Without autograd, MambaLayer/MambaModule run a fused forward (same parameters, same outputs to float
 # rounding; tests/nn/test_network_fast.py): on the CPU, per module, the compiled kernels of scan_cpu do the
 # residual + RMSNorm of both directions in one pass, conv+SiLU in one, and dt_proj+softplus, the scan,
 # the D skip and the SiLU(z) gate in one, with no tensor flips (direction 1 runs backwards in time
 # inside the kernels) and one matmul for both out_projs and their sum; float32 or bf16 autocast. On
-# CUDA with mamba_ssm: its fused selective_scan_fn, one call per direction. The one switch is
-# per model: ModelConfig.fused (constructor) or fused_inference(model, False) (temporarily) selects the
-# plain forward (the training path: torch ops, with the compiled scan and conv + SiLU under autograd on
-# the CPU unless scan_path is "torch" or "reference").
+# CUDA with mamba_ssm: its fused selective_scan_fn, one call per direction. With autograd (training) on
+# the CPU, dt_proj+softplus, the scan, the D skip and the gate run as one kernel pair with its backward
+# (scan_cpu.scan_train; tests/nn/ops/test_scan_train_kernel.py). The one switch is per model:
+# ModelConfig.fused (constructor) or fused_kernels(model, False) (temporarily) selects the plain forward
+# (torch ops, with the compiled scan and conv + SiLU under autograd on the CPU unless scan_path is
+# "torch" or "reference"): the reference for both fused paths.
 
 
 @contextlib.contextmanager
-def fused_inference(model: nn.Module, enabled: bool) -> Iterator[None]:
-    """Temporarily allow (True) or forbid (False) the fused no-grad forward in every Mamba layer of model."""
+def fused_kernels(model: nn.Module, enabled: bool) -> Iterator[None]:
+    """Temporarily allow (True) or forbid (False) the fused kernels (the no-grad forward and the training
+    scan) in every Mamba layer of model."""
     layers = [m for m in model.modules() if isinstance(m, MambaLayer)]
     prev = [m.fused for m in layers]
     for m in layers:
@@ -226,7 +229,8 @@ class MambaLayer(nn.Module):
     def _forward_plain(self, u: Tensor) -> Tensor:
         """The training forward (autograd, any device, any scan path), in torch ops except for the scan
         path's kernels and, on the CPU with a kernel scan path, the conv + SiLU (scan_cpu.conv_silu_train:
-        the same values to float rounding without the permute/pad copies; the torch code is the reference).
+        the same values to float rounding without the permute/pad copies) and, unless self.fused is off,
+        everything from dt_proj to the gate (scan_cpu.scan_train); the torch code below them is the reference.
         """
         G, B, L, _ = u.shape
         E, N, R = self.E, self.N, self.R
@@ -240,6 +244,12 @@ class MambaLayer(nn.Module):
             x = F.conv1d(F.pad(x, (self.conv_weight.shape[-1] - 1, 0)), self.conv_weight, self.conv_bias, groups=G * E)
             x = F.silu(x).reshape(B, G, E, L).permute(1, 0, 3, 2)   # (G, B, L, E)
         dbc = self.x_proj(x)                                        # (G, B, L, R + 2N)
+        if (self.fused and u.device.type == "cpu" and self.scan_path in ("auto", "fast", "kernel")
+                and scan_cpu.scan_train_usable(x, dbc, xz, R, N)):
+            # dt_proj, softplus, the scan, the D skip and the SiLU(z) gate in one kernel pair
+            y = scan_cpu.scan_train(x, dbc, R, self.dt_proj.weight, self.dt_proj.bias, -torch.exp(self.A_log),
+                                    self.D, xz)                     # (G, B, L, E) float32
+            return self.out_proj(y)
         dt, Bm, Cm = dbc.split([R, N, N], dim=-1)                  # split, not slices: no zero-filled grads
         delta = F.softplus(self.dt_proj(dt))                        # (G, B, L, E)
         A = -torch.exp(self.A_log)                                  # (G, E, N)

@@ -59,6 +59,7 @@ def test_quick_bench_writes_every_section(tmp_path: Path) -> None:
     assert [t["config"] for t in train_rows] == ["mmd_small", "mmd"]
     for t in train_rows:
         assert _positive(t["fp32_s_per_step"]) and _positive(t["bf16_s_per_step"]) and _positive(t["speedup_bf16"])
+        assert _positive(t["bf16_unfused_s_per_step"]) and _positive(t["speedup_fused"])
         assert 0.9 < t["grad_cosine_bf16_vs_fp32"] <= 1.0001  # bf16 rounding, same direction
     mem = r["memory"]
     assert mem["status"] == "ok", mem

@@ -59,7 +59,7 @@ def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
 def test_fast_forward_equals_plain_forward(name: str, over: dict, batch: int) -> None:
     model, inputs = _model_and_inputs(name, batch, **over)
     with torch.no_grad():
-        with network.fused_inference(model, False):
+        with network.fused_kernels(model, False):
             plain = model(*inputs)
         fast = model(*inputs)
     assert _rel(fast, plain) < 1e-5
@@ -71,7 +71,7 @@ def test_fast_forward_under_bf16_autocast_stays_close() -> None:
     with torch.no_grad():
         ref = model(*inputs)
         with torch.autocast("cpu", dtype=torch.bfloat16):
-            with network.fused_inference(model, False):
+            with network.fused_kernels(model, False):
                 plain = model(*inputs).float()
             fast = model(*inputs).float()
     assert _rel(plain, ref) < 5e-2 and _rel(fast, ref) < 5e-2  # bf16 rounding, either path
@@ -83,7 +83,7 @@ def test_training_path_is_the_plain_one_and_has_gradients() -> None:
     y.square().mean().backward()
     layer = model.enc1.blocks[0].temporal.mixer
     assert layer.A_log.grad is not None and layer.conv_weight.grad is not None and layer.D.grad is not None
-    with torch.no_grad(), network.fused_inference(model, False):
+    with torch.no_grad(), network.fused_kernels(model, False):
         assert _rel(y.detach(), model(*inputs)) < 1e-6
 
 

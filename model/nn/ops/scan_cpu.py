@@ -35,6 +35,7 @@ _failed: str | None = None
 MAX_STATE = 64
 _EB = 32  # channels per work item, as in scan_kernel.c
 _KMAX = 16  # conv taps of the training conv kernels (KMAX in scan_kernel.c)
+_RMAX = 32  # dt_proj rank of the training fused scan (RMAX in scan_kernel.c)
 
 
 def _cache_dir() -> Path:
@@ -100,8 +101,11 @@ def load() -> ctypes.CDLL | None:
         lib.mamba_module_pre.argtypes = [p, n, n, n, p, n, n, n, p, p, ctypes.c_float, p, p] + [n] * 6
         lib.mamba_conv_silu_fwd_train.argtypes = [p, n, p, p, p] + [n] * 5
         lib.mamba_conv_silu_bwd.argtypes = [p, n] + [p] * 4 + [n] + [p] * 3 + [n] * 5
+        lib.mamba_scan_train_fwd.argtypes = [p, p, n, n, p, p, p, p, p, n, p] + [n] * 6
+        lib.mamba_scan_train_bwd.argtypes = [p, p, n, n, p, p, p, p, p, n, p, p, p, n] + [p] * 8 + [n] * 6
         for fn in (lib.scan_forward, lib.scan_backward, lib.mamba_conv_silu, lib.mamba_scan_fused,
-                   lib.mamba_module_pre, lib.mamba_conv_silu_fwd_train, lib.mamba_conv_silu_bwd):
+                   lib.mamba_module_pre, lib.mamba_conv_silu_fwd_train, lib.mamba_conv_silu_bwd,
+                   lib.mamba_scan_train_fwd, lib.mamba_scan_train_bwd):
             fn.restype = None
         _lib = lib
         return lib
@@ -204,6 +208,67 @@ class KernelConvSiLU(torch.autograd.Function):
         load().mamba_conv_silu_bwd(_ptr(src), ctx.sx, _ptr(w), _ptr(b), _ptr(gy), _ptr(gsrc), W, _ptr(gw), _ptr(gb),
                                    _ptr(part), G, B, L, E, K)
         return gsrc, None, gw, gb
+
+
+class KernelMambaScan(torch.autograd.Function):
+    """y = (scan(x, delta, A, B, C) + D x) * SiLU(z), delta = softplus(dt_in W + dtb), on the CPU with the
+    compiled kernels: the training twin of scan_fused (everything of a Mamba mixer between x_proj and
+    out_proj), float32 arithmetic, forwards in time for every group.
+
+    x (G, B, L, E) float32; dbc (G, B, L, R + 2N): x_proj's output (dt_in, B, C); W (G, R, E), dtb
+    (G, 1, E): dt_proj; A (G, E, N); D (G, E); xz (G, B, L, 2E): in_proj's output, z = its second half,
+    read in place. dbc and xz are float32 or both bfloat16 (bf16 autocast). -> y (G, B, L, E) float32.
+    Why: see mamba_scan_train_fwd in scan_kernel.c (the unfused torch ops are the reference).
+    The backward returns xz's gradient with zeros in the first half (the conv's part comes separately).
+    """
+
+    @staticmethod
+    def forward(ctx, x: Tensor, dbc: Tensor, R: int, W: Tensor, dtb: Tensor, A: Tensor, D: Tensor,
+                xz: Tensor) -> Tensor:
+        G, B, L, E = x.shape
+        N = A.shape[-1]
+        dtype = dbc.dtype if dbc.dtype == xz.dtype and dbc.dtype in _IO_DTYPES else torch.float32
+        x = _io(x, torch.float32)
+        dbc, xz = _io(dbc, dtype), _io(xz, dtype)
+        W32, b32, A32, D32 = (_io(t, torch.float32) for t in (W, dtb.reshape(G, E), A, D))
+        y = torch.empty(G, B, L, E)
+        load().mamba_scan_train_fwd(_ptr(x), _ptr(dbc), dbc.shape[-1], R, _ptr(W32), _ptr(b32), _ptr(A32), _ptr(D32),
+                                    _ptr(xz[..., E:]), 2 * E, _ptr(y), G, B, L, E, N, int(dtype == torch.bfloat16))
+        ctx.save_for_backward(x, dbc, W32, b32, A32, D32, xz)
+        ctx.R, ctx.dtb_shape = R, dtb.shape
+        return y
+
+    @staticmethod
+    def backward(ctx, gy: Tensor):
+        x, dbc, W, dtb, A, D, xz = ctx.saved_tensors
+        G, B, L, E = x.shape
+        N, R, P = A.shape[-1], ctx.R, dbc.shape[-1]
+        gy = _io(gy, torch.float32)
+        gx, gxz, gdbc = torch.empty_like(x), torch.empty(G, B, L, 2 * E), torch.empty(G, B, L, P)
+        gW, gdtb, gA, gD = torch.empty_like(W), torch.empty_like(dtb), torch.empty_like(A), torch.empty_like(D)
+        nblk = (E + _EB - 1) // _EB
+        part, wpart, apart = torch.empty(G * B * nblk, L, P), torch.empty(G * B, E, R + 2), torch.empty(G * B, E, N)
+        load().mamba_scan_train_bwd(_ptr(x), _ptr(dbc), P, R, _ptr(W), _ptr(dtb), _ptr(A), _ptr(D), _ptr(xz[..., E:]),
+                                    2 * E, _ptr(gy), _ptr(gx), _ptr(gxz[..., E:]), 2 * E, _ptr(gdbc), _ptr(gW),
+                                    _ptr(gdtb), _ptr(gA), _ptr(gD), _ptr(part), _ptr(wpart), _ptr(apart),
+                                    G, B, L, E, N, int(dbc.dtype == torch.bfloat16))
+        return gx, gdbc, None, gW, gdtb.reshape(ctx.dtb_shape), gA, gD, gxz
+
+
+def scan_train_usable(x: Tensor, dbc: Tensor, xz: Tensor, R: int, N: int) -> bool:
+    """scan_train can run: CPU, x float32, dbc and xz float32 (or any float dtype under CPU autocast),
+    dt_proj rank and state size supported, kernel built."""
+    ok_act = all(t.dtype == torch.float32 or (t.is_floating_point() and cpu_autocast_dtype() is not None)
+                 for t in (dbc, xz))
+    return (x.device.type == "cpu" and x.dtype == torch.float32 and ok_act and R <= _RMAX and N <= MAX_STATE
+            and available())
+
+
+def scan_train(x: Tensor, dbc: Tensor, R: int, dt_weight: Tensor, dt_bias: Tensor, A: Tensor, D: Tensor,
+               xz: Tensor) -> Tensor:
+    """(scan(x, softplus(dt_proj(dt_in)), A, B, C) + D x) * SiLU(z) with autograd through KernelMambaScan;
+    the arguments as scan_fused's (reverse_from = G: every group forwards in time). Check scan_train_usable."""
+    return KernelMambaScan.apply(x, dbc, R, dt_weight, dt_bias, A, D, xz)
 
 
 def cpu_autocast_dtype() -> torch.dtype | None:

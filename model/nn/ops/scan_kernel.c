@@ -132,7 +132,31 @@ static inline __attribute__((always_inline)) __m512 exp2_v(__m512 v) {
             _mm512_storeu_ps((acc) + e_, _mm512_fmadd_ps(cv_, h_, _mm512_loadu_ps((acc) + e_)));              \
         }                                                                                                     \
     } while (0)
+/* STATE_STEP that also stores the step's decays exp2(d[e] * al[e]) to ak (the training backward reuses them). */
+#define STATE_STEP_KEEP(hn, an, d, dx, acc, b, c, n, ak)                                                        \
+    do {                                                                                                      \
+        __m512 bv_ = _mm512_set1_ps(b), cv_ = _mm512_set1_ps(c);                                              \
+        for (long e_ = 0; e_ < (n); e_ += 16) {                                                               \
+            __m512 a_ = exp2_v(_mm512_mul_ps(_mm512_loadu_ps((d) + e_), _mm512_loadu_ps((an) + e_)));         \
+            __m512 h_ = _mm512_fmadd_ps(a_, _mm512_loadu_ps((hn) + e_), _mm512_mul_ps(_mm512_loadu_ps((dx) + e_), bv_)); \
+            _mm512_storeu_ps((ak) + e_, a_);                                                                  \
+            _mm512_storeu_ps((hn) + e_, h_);                                                                  \
+            _mm512_storeu_ps((acc) + e_, _mm512_fmadd_ps(cv_, h_, _mm512_loadu_ps((acc) + e_)));              \
+        }                                                                                                     \
+    } while (0)
 #else
+#define STATE_STEP_KEEP(hn, an, d, dx, acc, b, c, n, ak)                                                        \
+    do {                                                                                                      \
+        float *hn_ = (hn);                                                                                    \
+        const float *an_ = (an);                                                                              \
+        for (long e_ = 0; e_ < (n); e_++) {                                                                   \
+            float a_ = exp2_fast((d)[e_] * an_[e_]);                                                          \
+            float hv_ = a_ * hn_[e_] + (dx)[e_] * (b);                                                        \
+            (ak)[e_] = a_;                                                                                    \
+            hn_[e_] = hv_;                                                                                    \
+            (acc)[e_] += (c) * hv_;                                                                           \
+        }                                                                                                     \
+    } while (0)
 #define STATE_STEP(hn, an, d, dx, acc, b, c, n)                                                                 \
     do {                                                                                                      \
         float *hn_ = (hn);                                                                                    \
@@ -151,13 +175,59 @@ static inline __attribute__((always_inline)) void prefetch_row(const void *p, lo
     for (long i = 0; i < bytes; i += 64) __builtin_prefetch((const char *)p + i);
 }
 
+/* p[e] = bias[e] + sum_r dt[r] W[r * sW + e] for e < NE (dt_proj of one row; p[NE..] untouched).
+ * Why not the plain loop over r with p[e] += ...: compilers keep p in memory across r, so the R
+ * multiply-adds form a chain through store-to-load forwarding (measured: the hottest spot of the fused
+ * scans). Here the sums stay in registers, four independent chains (two halves x even/odd r). */
+#define DEFINE_DT_PROJ(NAME, T, LD)                                                                            \
+static inline __attribute__((always_inline)) void                                                               \
+NAME(const T *restrict dt, long R, const float *restrict W, long sW, const float *restrict bias,              \
+     float *restrict p, long NE) {                                                                            \
+    DT_PROJ_BODY(LD)                                                                                          \
+}
+#if defined(__AVX512F__)
+#define DT_PROJ_BODY(LD)                                                                                       \
+    for (long h0 = 0; h0 < NE; h0 += 32) {                                                                    \
+        long n0 = NE - h0 < 16 ? NE - h0 : 16, n1 = NE - h0 - 16;                                             \
+        n1 = n1 < 0 ? 0 : n1 > 16 ? 16 : n1;                                                                  \
+        __mmask16 m0 = (__mmask16)((1u << n0) - 1u), m1 = (__mmask16)((1u << n1) - 1u);                       \
+        const float *w0 = W + h0, *w1 = W + h0 + 16;                                                          \
+        __m512 a0 = _mm512_maskz_loadu_ps(m0, bias + h0), a1 = _mm512_setzero_ps();                            \
+        __m512 b0 = _mm512_maskz_loadu_ps(m1, bias + h0 + 16), b1 = _mm512_setzero_ps();                       \
+        long r = 0;                                                                                           \
+        for (; r + 1 < R; r += 2) {                                                                           \
+            __m512 v = _mm512_set1_ps(LD(dt[r])), u = _mm512_set1_ps(LD(dt[r + 1]));                         \
+            a0 = _mm512_fmadd_ps(v, _mm512_maskz_loadu_ps(m0, w0 + r * sW), a0);                              \
+            b0 = _mm512_fmadd_ps(v, _mm512_maskz_loadu_ps(m1, w1 + r * sW), b0);                              \
+            a1 = _mm512_fmadd_ps(u, _mm512_maskz_loadu_ps(m0, w0 + (r + 1) * sW), a1);                        \
+            b1 = _mm512_fmadd_ps(u, _mm512_maskz_loadu_ps(m1, w1 + (r + 1) * sW), b1);                        \
+        }                                                                                                     \
+        if (r < R) {                                                                                          \
+            __m512 v = _mm512_set1_ps(LD(dt[r]));                                                             \
+            a0 = _mm512_fmadd_ps(v, _mm512_maskz_loadu_ps(m0, w0 + r * sW), a0);                              \
+            b0 = _mm512_fmadd_ps(v, _mm512_maskz_loadu_ps(m1, w1 + r * sW), b0);                              \
+        }                                                                                                     \
+        _mm512_mask_storeu_ps(p + h0, m0, _mm512_add_ps(a0, a1));                                             \
+        _mm512_mask_storeu_ps(p + h0 + 16, m1, _mm512_add_ps(b0, b1));                                        \
+    }
+#else
+#define DT_PROJ_BODY(LD)                                                                                       \
+    for (long e = 0; e < NE; e++) {                                                                           \
+        float acc = bias[e];                                                                                  \
+        for (long r = 0; r < R; r++) acc += LD(dt[r]) * W[r * sW + e];                                        \
+        p[e] = acc;                                                                                           \
+    }
+#endif
+DEFINE_DT_PROJ(dt_proj_f32, float, LD_F32)
+DEFINE_DT_PROJ(dt_proj_bf16, bf16, LD_BF16)
+
 /* One (sample, channel block) forward. Pointers are at the sample's first row and the block's first
  * channel; s* are row strides (values per time step). The step runs over all EBK channels; channels
  * NE..EBK-1 are padding (delta = 0, so their state stays 0) and nothing is read or written for them.
  * NE is EBK (a compile-time trip count) for full blocks, or the variable ne for a partial last one.
  * delta: with Wdt NULL, read from dt (channels of rows sd apart); else dt_proj is applied here:
  * delta = softplus(dtb[e] + sum_r dt[r] Wdt[r * sW + e]), dt pointing at the R inputs of each row. */
-#define DEFINE_FWD_BLOCK(NAME, EBK, NE, T, LD, ST)                                                             \
+#define DEFINE_FWD_BLOCK(NAME, EBK, NE, T, LD, ST, DTP)                                                             \
 static inline __attribute__((always_inline)) void                                                               \
 NAME(const T *restrict x, long sx, const T *restrict dt, long sd, const float *restrict A, long sA,           \
      const T *restrict Bm, const T *restrict Cm, long sbc, const float *restrict D,                          \
@@ -189,12 +259,7 @@ NAME(const T *restrict x, long sx, const T *restrict dt, long sd, const float *r
         }                                                                                                     \
         for (long e = 0; e < NE; e++) xv[e] = LD(xt[e]);                                                      \
         if (Wdt) {                                                                                            \
-            for (long e = 0; e < NE; e++) d[e] = dtb[e];                                                      \
-            for (long r = 0; r < R; r++) {                                                                    \
-                float v = LD(dtt[r]);                                                                         \
-                const float *wr = Wdt + r * sW;                                                               \
-                for (long e = 0; e < NE; e++) d[e] += v * wr[e];                                              \
-            }                                                                                                 \
+            DTP(dtt, R, Wdt, sW, dtb, d, NE);                                                                 \
             for (long e = 0; e < NE; e++) d[e] = softplus(d[e]);                                              \
         } else {                                                                                              \
             for (long e = 0; e < NE; e++) d[e] = LD(dtt[e]);                                                  \
@@ -218,12 +283,12 @@ NAME(const T *restrict x, long sx, const T *restrict dt, long sd, const float *r
     }                                                                                                         \
 }
 
-DEFINE_FWD_BLOCK(fwd_block32, 32, 32, float, LD_F32, ST_F32)
-DEFINE_FWD_BLOCK(fwd_block16, 16, 16, float, LD_F32, ST_F32)
-DEFINE_FWD_BLOCK(fwd_block_part, 32, ne, float, LD_F32, ST_F32)
-DEFINE_FWD_BLOCK(fwd_block32_bf16, 32, 32, bf16, LD_BF16, ST_BF16)
-DEFINE_FWD_BLOCK(fwd_block16_bf16, 16, 16, bf16, LD_BF16, ST_BF16)
-DEFINE_FWD_BLOCK(fwd_block_part_bf16, 32, ne, bf16, LD_BF16, ST_BF16)
+DEFINE_FWD_BLOCK(fwd_block32, 32, 32, float, LD_F32, ST_F32, dt_proj_f32)
+DEFINE_FWD_BLOCK(fwd_block16, 16, 16, float, LD_F32, ST_F32, dt_proj_f32)
+DEFINE_FWD_BLOCK(fwd_block_part, 32, ne, float, LD_F32, ST_F32, dt_proj_f32)
+DEFINE_FWD_BLOCK(fwd_block32_bf16, 32, 32, bf16, LD_BF16, ST_BF16, dt_proj_bf16)
+DEFINE_FWD_BLOCK(fwd_block16_bf16, 16, 16, bf16, LD_BF16, ST_BF16, dt_proj_bf16)
+DEFINE_FWD_BLOCK(fwd_block_part_bf16, 32, ne, bf16, LD_BF16, ST_BF16, dt_proj_bf16)
 
 /* Blocks of a row of E channels: full blocks of EB, then one of 16 or EB for the rest. */
 static inline long num_blocks(long E) { return (E + EB - 1) / EB; }
@@ -688,5 +753,342 @@ void mamba_module_pre(const void *h, long hb, long ht, long hc, const float *r, 
             }
         }
         free(buf);
+    }
+}
+
+/* ------------------------------------------------------- fused scan, training pair (autograd) */
+
+/* The training twin of mamba_scan_fused, everything of a Mamba mixer between x_proj and out_proj:
+ *   p_t = dtb + dt_in_t W,  delta_t = softplus(p_t),  y_t = (scan(x, delta, A, B, C)_t + D x_t) * SiLU(z_t)
+ * with its backward, for S = G*B samples (sample s in group s / B), all running forwards in time (the
+ * training path flips a time-reversed direction before the layer).
+ * x: (S, L, E) float32 contiguous (the conv + SiLU output); dbc: x_proj output rows (S, L, sbc) holding
+ * dt_in (R values), B (N), C (N); z: rows (S, L, sz) (the second half of in_proj's xz, read in place);
+ * dbc and z are float32, or bfloat16 when is_bf16 (bf16 autocast), all arithmetic float32.
+ * W: dt_proj weight (G, R, E); dtb, D: (G, E); A: (G, E, N), float32. y: (S, L, E) float32.
+ * Why: the unfused path runs dt_proj, softplus, the D skip, SiLU(z) and the gate as separate torch ops,
+ * each a pass over a (G, B, L, E) tensor forward and another one or two backward, plus the casts of
+ * delta, B and C to float32 under autocast and a zero-filled gradient for the split of dbc.
+ * The backward recomputes a block's states (like scan_backward) and also keeps per step its delta,
+ * softplus'(p) = sigmoid(p) and C.h, so nothing beyond the inputs is saved between the passes. Sums
+ * over channels (the gradients of dt_in, B, C) are per block, reduced afterwards; sums over samples
+ * (W, dtb, D, A) per sample, reduced over each group's samples in a fixed order: the same bits for
+ * any thread count. */
+#define RMAX 32  /* dt_proj rank (ceil(d_model / 16)) held on the stack: scan_cpu checks R <= RMAX */
+
+#define DEFINE_TRAIN_FWD(NAME, T, LD, DTP)                                                                          \
+static inline __attribute__((always_inline)) void                                                               \
+NAME(const float *restrict x, long E, const T *restrict dbc, long sbc, long R, const float *restrict W,        \
+     const float *restrict dtb, const float *restrict A, const float *restrict D, const T *restrict z, long sz, \
+     float *restrict y, long L, float *restrict hs, float *restrict as, float *restrict accs,                 \
+     float *restrict ds, float *restrict sps, long NE, long N) {                                              \
+    float h[NMAX * EB], Al[NMAX * EB];                                                                        \
+    float dx[EB], xv[EB], acc[EB], Dv[EB], bv[EB], p[EB];                                                     \
+    for (long n = 0; n < N; n++)                                                                              \
+        for (long e = 0; e < EB; e++) {                                                                       \
+            Al[n * EB + e] = e < NE ? A[e * N + n] * LOG2E : 0.0f;                                            \
+            h[n * EB + e] = 0.0f;                                                                             \
+        }                                                                                                     \
+    for (long e = 0; e < EB; e++) {                                                                           \
+        dx[e] = xv[e] = p[e] = 0.0f;                                                                          \
+        Dv[e] = e < NE ? D[e] : 0.0f;                                                                         \
+        bv[e] = e < NE ? dtb[e] : 0.0f;                                                                       \
+    }                                                                                                         \
+    /* pass 1, every step at once: delta (and softplus'), off the scan's critical path: inside the scan  \
+     * loop, the dt_proj -> exp -> divide chain of each step held up that step's state updates */          \
+    for (long t = 0; t < L; t++) {                                                                            \
+        DTP(dbc + t * sbc, R, W, E, bv, p, NE);                                                               \
+        for (long e = 0; e < NE; e++) ds[t * EB + e] = softplus(p[e]);                                        \
+        for (long e = NE; e < EB; e++) ds[t * EB + e] = 0.0f;                                                 \
+        if (sps) for (long e = 0; e < EB; e++) sps[t * EB + e] = 1.0f / (1.0f + exp_fast(-p[e]));             \
+    }                                                                                                         \
+    for (long t = 0; t < L; t++) {                                                                            \
+        const T *row = dbc + t * sbc;                                                                         \
+        const float *d = ds + t * EB;                                                                         \
+        if (t + PF < L) {                                                                                     \
+            prefetch_row(x + (t + PF) * E, NE * 4);                                                           \
+            if (y) prefetch_row(z + (t + PF) * sz, NE * sizeof(T));                                           \
+        }                                                                                                     \
+        for (long e = 0; e < NE; e++) { xv[e] = x[t * E + e]; dx[e] = d[e] * xv[e]; }                         \
+        for (long e = 0; e < EB; e++) acc[e] = 0.0f;                                                          \
+        if (as) {                                                                                             \
+            for (long n = 0; n < N; n++) {                                                                    \
+                float b = LD(row[R + n]), c = LD(row[R + N + n]);                                             \
+                STATE_STEP_KEEP(h + n * EB, Al + n * EB, d, dx, acc, b, c, EB, as + (t * N + n) * EB);        \
+            }                                                                                                 \
+        } else {                                                                                              \
+            for (long n = 0; n < N; n++) {                                                                    \
+                float b = LD(row[R + n]), c = LD(row[R + N + n]);                                             \
+                STATE_STEP(h + n * EB, Al + n * EB, d, dx, acc, b, c, EB);                                    \
+            }                                                                                                 \
+        }                                                                                                     \
+        if (y) {                                                                                              \
+            const T *zt = z + t * sz;                                                                         \
+            float *yt = y + t * E;                                                                            \
+            for (long e = 0; e < NE; e++) yt[e] = (acc[e] + Dv[e] * xv[e]) * silu(LD(zt[e]));                 \
+        }                                                                                                     \
+        if (hs) {                                                                                             \
+            memcpy(hs + t * N * EB, h, sizeof(float) * N * EB);                                               \
+            memcpy(accs + t * EB, acc, sizeof(float) * EB);                                                   \
+        }                                                                                                     \
+    }                                                                                                         \
+}
+
+/* The reverse-time step of the scan for one block's N state rows (EB channels each), given dL/dy_t = g:
+ *   gh[n] = gh[n] * a_{t+1}[n] + g C_t[n]            (dL/dh_t; a1 holds a_{t+1}, zeros at the last step)
+ *   gdd   = gh[n] * (h_t[n] - dx B_t[n])             (dL/d(delta A): h_{t-1} a_t = h_t - delta x B)
+ *   sdA += gdd A[n];  shB += gh[n] B_t[n];  gA[n] += gdd delta
+ *   gB[n] = sum_e gh[n] dx;  gC[n] = sum_e g h_t[n]   (sums over the block's channels)
+ * sdA and shB are written (EB values), gA and gh updated in place. With AVX-512 the 2N sums over channels
+ * are done 16 rows at a time by a transposing reduction (46 instructions for 16 sums instead of ~9 each). */
+#if defined(__AVX512F__)
+/* out[n] = sum of the 16 lanes of v[n], n < 16 */
+static inline __attribute__((always_inline)) void hsum16x16(const __m512 *v, float *out) {
+    __m512 w[8], x[4], y[2];
+    for (int k = 0; k < 8; k++)   /* 128-bit lanes 0, 1: row 2k; 2, 3: row 2k + 1 */
+        w[k] = _mm512_add_ps(_mm512_shuffle_f32x4(v[2 * k], v[2 * k + 1], 0x44),
+                             _mm512_shuffle_f32x4(v[2 * k], v[2 * k + 1], 0xEE));
+    for (int k = 0; k < 4; k++)   /* lane j: row 4k + j */
+        x[k] = _mm512_add_ps(_mm512_shuffle_f32x4(w[2 * k], w[2 * k + 1], 0x88),
+                             _mm512_shuffle_f32x4(w[2 * k], w[2 * k + 1], 0xDD));
+    for (int k = 0; k < 2; k++)   /* lane j, elements 0-1: row 8k + j; 2-3: row 8k + 4 + j */
+        y[k] = _mm512_add_ps(_mm512_shuffle_ps(x[2 * k], x[2 * k + 1], _MM_SHUFFLE(1, 0, 1, 0)),
+                             _mm512_shuffle_ps(x[2 * k], x[2 * k + 1], _MM_SHUFFLE(3, 2, 3, 2)));
+    /* element 4j + i: row 4i + j */
+    __m512 z = _mm512_add_ps(_mm512_shuffle_ps(y[0], y[1], _MM_SHUFFLE(2, 0, 2, 0)),
+                             _mm512_shuffle_ps(y[0], y[1], _MM_SHUFFLE(3, 1, 3, 1)));
+    const __m512i idx = _mm512_setr_epi32(0, 4, 8, 12, 1, 5, 9, 13, 2, 6, 10, 14, 3, 7, 11, 15);
+    _mm512_storeu_ps(out, _mm512_permutexvar_ps(idx, z));
+}
+#endif
+
+static inline __attribute__((always_inline)) void
+bwd_state_rows(long N, float *restrict gh, float *restrict gA, const float *restrict A, const float *restrict ht,
+               const float *restrict a1, const float *restrict g, const float *restrict dx,
+               const float *restrict d, const float *restrict bn, const float *restrict cn, float *restrict sdA,
+               float *restrict shB, float *restrict gB, float *restrict gC) {
+#if defined(__AVX512F__) && EB == 32
+    __m512 sb[NMAX], sc[NMAX], tmp[16];
+    __m512 sdA0 = _mm512_setzero_ps(), sdA1 = _mm512_setzero_ps(), shB0 = _mm512_setzero_ps(), shB1 = _mm512_setzero_ps();
+    const __m512 g0 = _mm512_loadu_ps(g), g1 = _mm512_loadu_ps(g + 16), dx0 = _mm512_loadu_ps(dx),
+                 dx1 = _mm512_loadu_ps(dx + 16), d0 = _mm512_loadu_ps(d), d1 = _mm512_loadu_ps(d + 16);
+    for (long n = 0; n < N; n++) {
+        const long o = n * EB;
+        const __m512 bv = _mm512_set1_ps(bn[n]), cv = _mm512_set1_ps(cn[n]);
+        const __m512 h0 = _mm512_loadu_ps(ht + o), h1 = _mm512_loadu_ps(ht + o + 16);
+        __m512 gh0 = _mm512_fmadd_ps(_mm512_loadu_ps(gh + o), _mm512_loadu_ps(a1 + o), _mm512_mul_ps(g0, cv));
+        __m512 gh1 = _mm512_fmadd_ps(_mm512_loadu_ps(gh + o + 16), _mm512_loadu_ps(a1 + o + 16), _mm512_mul_ps(g1, cv));
+        _mm512_storeu_ps(gh + o, gh0);
+        _mm512_storeu_ps(gh + o + 16, gh1);
+        const __m512 gdd0 = _mm512_mul_ps(gh0, _mm512_fnmadd_ps(dx0, bv, h0));
+        const __m512 gdd1 = _mm512_mul_ps(gh1, _mm512_fnmadd_ps(dx1, bv, h1));
+        sdA0 = _mm512_fmadd_ps(gdd0, _mm512_loadu_ps(A + o), sdA0);
+        sdA1 = _mm512_fmadd_ps(gdd1, _mm512_loadu_ps(A + o + 16), sdA1);
+        shB0 = _mm512_fmadd_ps(gh0, bv, shB0);
+        shB1 = _mm512_fmadd_ps(gh1, bv, shB1);
+        _mm512_storeu_ps(gA + o, _mm512_fmadd_ps(gdd0, d0, _mm512_loadu_ps(gA + o)));
+        _mm512_storeu_ps(gA + o + 16, _mm512_fmadd_ps(gdd1, d1, _mm512_loadu_ps(gA + o + 16)));
+        sb[n] = _mm512_fmadd_ps(gh1, dx1, _mm512_mul_ps(gh0, dx0));
+        sc[n] = _mm512_fmadd_ps(g1, h1, _mm512_mul_ps(g0, h0));
+    }
+    _mm512_storeu_ps(sdA, sdA0);
+    _mm512_storeu_ps(sdA + 16, sdA1);
+    _mm512_storeu_ps(shB, shB0);
+    _mm512_storeu_ps(shB + 16, shB1);
+    float out[16];
+    for (long n0 = 0; n0 < N; n0 += 16) {
+        long m = N - n0 < 16 ? N - n0 : 16;
+        for (int which = 0; which < 2; which++) {
+            const __m512 *src = which ? sc : sb;
+            for (long k = 0; k < 16; k++) tmp[k] = k < m ? src[n0 + k] : _mm512_setzero_ps();
+            hsum16x16(tmp, out);
+            float *dst = which ? gC : gB;
+            for (long k = 0; k < m; k++) dst[n0 + k] = out[k];
+        }
+    }
+#else
+    for (long e = 0; e < EB; e++) sdA[e] = shB[e] = 0.0f;
+    for (long n = 0; n < N; n++) {
+        float b = bn[n], c = cn[n], sb = 0.0f, sc = 0.0f;
+        float *ghn = gh + n * EB, *gan = gA + n * EB;
+        const float *an = A + n * EB, *htn = ht + n * EB, *a1n = a1 + n * EB;
+        for (long e = 0; e < EB; e++) {
+            float ghv = ghn[e] * a1n[e] + g[e] * c;
+            float gdd = ghv * (htn[e] - dx[e] * b);
+            ghn[e] = ghv;
+            sdA[e] += gdd * an[e];
+            shB[e] += ghv * b;
+            gan[e] += gdd * d[e];
+            sb += ghv * dx[e];
+            sc += g[e] * htn[e];
+        }
+        gB[n] = sb;
+        gC[n] = sc;
+    }
+#endif
+}
+
+/* One (sample, channel block) backward: gx (L, E rows), gz (rows sgz apart), part: (L, R + 2N) sums
+ * over the block's channels of the gradients of dt_in, B, C; wpart: (NE, R + 2) per channel: the
+ * gradients of W (R values), dtb, D; apart: (NE, N) the gradient of A. scratch: L * (2N + 3) * EB floats. */
+#define DEFINE_TRAIN_BWD(NAME, FWD, T, LD)                                                                     \
+static inline __attribute__((always_inline)) void                                                               \
+NAME(const float *restrict x, long E, const T *restrict dbc, long sbc, long R, const float *restrict W,        \
+     const float *restrict dtb, const float *restrict A, const float *restrict D, const T *restrict z, long sz, \
+     const float *restrict gy, float *restrict gx, float *restrict gz, long sgz, float *restrict part,        \
+     float *restrict wpart, float *restrict apart, long L, float *restrict scratch, long NE, long N) {       \
+    float *hs = scratch, *as = hs + L * N * EB, *accs = as + L * N * EB, *ds = accs + L * EB,                 \
+          *sps = ds + L * EB;                                                                                 \
+    FWD(x, E, dbc, sbc, R, W, dtb, A, D, z, sz, NULL, L, hs, as, accs, ds, sps, NE, N);                       \
+    float gh[NMAX * EB], At[NMAX * EB], gAt[NMAX * EB], gW[RMAX * EB], none[NMAX * EB];                        \
+    float xv[EB], dx[EB], g[EB], sdA[EB], shB[EB], gp[EB], Dv[EB], gb[EB], gDv[EB];                           \
+    long P = R + 2 * N;                                                                                       \
+    for (long n = 0; n < N; n++)                                                                              \
+        for (long e = 0; e < EB; e++) {                                                                       \
+            At[n * EB + e] = e < NE ? A[e * N + n] : 0.0f;                                                    \
+            gh[n * EB + e] = gAt[n * EB + e] = none[n * EB + e] = 0.0f;                                       \
+        }                                                                                                     \
+    for (long i = 0; i < R * EB; i++) gW[i] = 0.0f;                                                           \
+    for (long e = 0; e < EB; e++) {                                                                           \
+        xv[e] = dx[e] = g[e] = gp[e] = gb[e] = gDv[e] = 0.0f;                                                 \
+        Dv[e] = e < NE ? D[e] : 0.0f;                                                                         \
+    }                                                                                                         \
+    for (long t = L - 1; t >= 0; t--) {                                                                       \
+        const T *row = dbc + t * sbc, *zt = z + t * sz;                                                       \
+        if (t >= PF) {                                                                                        \
+            prefetch_row(x + (t - PF) * E, NE * 4);                                                           \
+            prefetch_row(gy + (t - PF) * E, NE * 4);                                                          \
+            prefetch_row(z + (t - PF) * sz, NE * sizeof(T));                                                  \
+            prefetch_row(gx + (t - PF) * E, NE * 4);                                                          \
+            prefetch_row(gz + (t - PF) * sgz, NE * 4);                                                        \
+        }                                                                                                     \
+        const float *d = ds + t * EB, *sp = sps + t * EB, *ac = accs + t * EB;                                \
+        const float *ht = hs + t * N * EB, *an1 = t + 1 < L ? as + (t + 1) * N * EB : none;                   \
+        const float *gyt = gy + t * E;                                                                        \
+        for (long e = 0; e < NE; e++) {                                                                       \
+            float zv = LD(zt[e]), sg = 1.0f / (1.0f + exp_fast(-zv)), gv = gyt[e];                            \
+            xv[e] = x[t * E + e];                                                                             \
+            g[e] = gv * zv * sg;                                 /* dL/d(scan y) = gy SiLU(z) */              \
+            gz[t * sgz + e] = gv * (ac[e] + Dv[e] * xv[e]) * sg * (1.0f + zv * (1.0f - sg));                  \
+            gDv[e] += g[e] * xv[e];                                                                           \
+            dx[e] = d[e] * xv[e];                                                                             \
+        }                                                                                                     \
+        float *pt = part + t * P, bn[NMAX], cn[NMAX];                                                         \
+        for (long n = 0; n < N; n++) { bn[n] = LD(row[R + n]); cn[n] = LD(row[R + N + n]); }                  \
+        bwd_state_rows(N, gh, gAt, At, ht, an1, g, dx, d, bn, cn, sdA, shB, pt + R, pt + R + N);              \
+        for (long e = 0; e < NE; e++) {                                                                       \
+            gx[t * E + e] = shB[e] * d[e] + g[e] * Dv[e];                                                     \
+            gp[e] = (sdA[e] + shB[e] * xv[e]) * sp[e];            /* dL/dp = dL/ddelta softplus'(p) */       \
+            gb[e] += gp[e];                                                                                   \
+        }                                                                                                     \
+        for (long r = 0; r < R; r++) {                                                                        \
+            float v = LD(row[r]), s = 0.0f;                                                                   \
+            const float *wr = W + r * E;                                                                      \
+            float *gwr = gW + r * EB;                                                                         \
+            for (long e = 0; e < NE; e++) {                                                                   \
+                gwr[e] += v * gp[e];                                                                          \
+                s += gp[e] * wr[e];                                                                           \
+            }                                                                                                 \
+            pt[r] = s;                                                                                        \
+        }                                                                                                     \
+    }                                                                                                         \
+    for (long e = 0; e < NE; e++) {                                                                           \
+        for (long r = 0; r < R; r++) wpart[e * (R + 2) + r] = gW[r * EB + e];                                 \
+        wpart[e * (R + 2) + R] = gb[e];                                                                       \
+        wpart[e * (R + 2) + R + 1] = gDv[e];                                                                  \
+        for (long n = 0; n < N; n++) apart[e * N + n] = gAt[n * EB + e];                                      \
+    }                                                                                                         \
+}
+
+DEFINE_TRAIN_FWD(train_fwd_f32, float, LD_F32, dt_proj_f32)
+DEFINE_TRAIN_FWD(train_fwd_bf16, bf16, LD_BF16, dt_proj_bf16)
+DEFINE_TRAIN_BWD(train_bwd_f32, train_fwd_f32, float, LD_F32)
+DEFINE_TRAIN_BWD(train_bwd_bf16, train_fwd_bf16, bf16, LD_BF16)
+
+/* FN(args..., NE, N) with compile-time NE = EB and N = 16 where the shape allows. */
+#define TRAIN_DISPATCH(FN, ne, N, ...)                                                                        \
+    do {                                                                                                      \
+        if ((ne) == EB && (N) == 16) FN(__VA_ARGS__, EB, 16);                                                 \
+        else if ((ne) == EB) FN(__VA_ARGS__, EB, N);                                                          \
+        else FN(__VA_ARGS__, ne, N);                                                                          \
+    } while (0)
+
+void mamba_scan_train_fwd(const float *x, const void *dbc, long sbc, long R, const float *W, const float *dtb,
+                          const float *A, const float *D, const void *z, long sz, float *y,
+                          long G, long B, long L, long E, long N, long is_bf16) {
+    long nblk = num_blocks(E);
+#pragma omp parallel
+    {
+        float *ds = (float *)malloc(sizeof(float) * L * EB);
+#pragma omp for schedule(dynamic, 1)
+        for (long item = 0; item < G * B * nblk; item++) {
+            long s = item / nblk, e0 = (item % nblk) * EB, g = s / B, ne = E - e0 < EB ? E - e0 : EB;
+            long o = s * L * E + e0;
+            if (is_bf16) TRAIN_DISPATCH(train_fwd_bf16, ne, N, x + o, E, (const bf16 *)dbc + s * L * sbc, sbc, R,
+                                        W + g * R * E + e0, dtb + g * E + e0, A + (g * E + e0) * N, D + g * E + e0,
+                                        (const bf16 *)z + s * L * sz + e0, sz, y + o, L, NULL, NULL, NULL, ds, NULL);
+            else TRAIN_DISPATCH(train_fwd_f32, ne, N, x + o, E, (const float *)dbc + s * L * sbc, sbc, R,
+                                W + g * R * E + e0, dtb + g * E + e0, A + (g * E + e0) * N, D + g * E + e0,
+                                (const float *)z + s * L * sz + e0, sz, y + o, L, NULL, NULL, NULL, ds, NULL);
+        }
+        free(ds);
+    }
+}
+
+/* gy (S, L, E) float32 -> gx (S, L, E); gz: rows sgz apart (the gradient of xz, sgz = 2E, pointing at
+ * column E: columns 0..E-1 of each row are set to 0 here, the conv's gradient comes separately);
+ * gdbc (S, L, R + 2N); gW (G, R, E); gdtb, gD (G, E); gA (G, E, N); all float32.
+ * part: scratch (S * nblk, L, R + 2N); wpart: (S, E, R + 2); apart: (S, E, N). */
+void mamba_scan_train_bwd(const float *x, const void *dbc, long sbc, long R, const float *W, const float *dtb,
+                          const float *A, const float *D, const void *z, long sz, const float *gy, float *gx,
+                          float *gz, long sgz, float *gdbc, float *gW, float *gdtb, float *gA, float *gD,
+                          float *part, float *wpart, float *apart, long G, long B, long L, long E, long N,
+                          long is_bf16) {
+    long nblk = num_blocks(E), P = R + 2 * N, S = G * B;
+#pragma omp parallel
+    {
+        float *scratch = (float *)malloc(sizeof(float) * L * (2 * N + 3) * EB);
+        if (sgz >= 2 * E) {
+#pragma omp for schedule(static) nowait
+            for (long r = 0; r < S * L; r++) memset(gz + r * sgz - E, 0, sizeof(float) * E);
+        }
+#pragma omp for schedule(dynamic, 1)
+        for (long item = 0; item < S * nblk; item++) {
+            long s = item / nblk, e0 = (item % nblk) * EB, g = s / B, ne = E - e0 < EB ? E - e0 : EB;
+            long o = s * L * E + e0;
+            float *pp = part + item * L * P, *wp = wpart + (s * E + e0) * (R + 2), *ap = apart + (s * E + e0) * N;
+            if (is_bf16) TRAIN_DISPATCH(train_bwd_bf16, ne, N, x + o, E, (const bf16 *)dbc + s * L * sbc, sbc, R,
+                                        W + g * R * E + e0, dtb + g * E + e0, A + (g * E + e0) * N, D + g * E + e0,
+                                        (const bf16 *)z + s * L * sz + e0, sz, gy + o, gx + o,
+                                        gz + s * L * sgz + e0, sgz, pp, wp, ap, L, scratch);
+            else TRAIN_DISPATCH(train_bwd_f32, ne, N, x + o, E, (const float *)dbc + s * L * sbc, sbc, R,
+                                W + g * R * E + e0, dtb + g * E + e0, A + (g * E + e0) * N, D + g * E + e0,
+                                (const float *)z + s * L * sz + e0, sz, gy + o, gx + o,
+                                gz + s * L * sgz + e0, sgz, pp, wp, ap, L, scratch);
+        }
+        free(scratch);
+#pragma omp for schedule(static) nowait  /* after the items' barrier: every part written */
+        for (long s = 0; s < S; s++)
+            for (long i = 0; i < L * P; i++) {
+                float sum = 0.0f;
+                for (long k = 0; k < nblk; k++) sum += part[(s * nblk + k) * L * P + i];
+                gdbc[s * L * P + i] = sum;
+            }
+#pragma omp for schedule(static)
+        for (long c = 0; c < G * E; c++) {  /* channel c = g * E + e: its group's samples b = 0..B-1 in order */
+            long g = c / E, e = c % E;
+            for (long j = 0; j < R + 2; j++) {
+                float sum = 0.0f;
+                for (long b = 0; b < B; b++) sum += wpart[((g * B + b) * E + e) * (R + 2) + j];
+                if (j < R) gW[(g * R + j) * E + e] = sum;
+                else if (j == R) gdtb[c] = sum;
+                else gD[c] = sum;
+            }
+            for (long n = 0; n < N; n++) {
+                float sum = 0.0f;
+                for (long b = 0; b < B; b++) sum += apart[((g * B + b) * E + e) * N + n];
+                gA[c * N + n] = sum;
+            }
+        }
     }
 }
