@@ -57,6 +57,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=None, help="diffusion steps (default: the model's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--overlap", type=int, default=None, help="window overlap in frames (default: the model's)")
+    p.add_argument("--variation", type=float, default=None, metavar="T",
+                   help="sampler noise scale 0..1: 0 one result whatever the seed (the most accurate), 1 the "
+                        "trained diffusion's variety (default: the model's)")
     p.add_argument("--weights", default=None, help="weights .safetensors (default: the bundled ones)")
     p.add_argument("--convention", default="auto", help="tracking axes: auto, unity, openxr, blender, blender_xr")
     p.add_argument("--units", default="auto", help="tracking units: auto, m, cm, mm")
@@ -125,6 +128,8 @@ def main(argv: list[str]) -> int:
         exports = parse_exports(args.export)
         gt_options = _gt_options(args)
         target_options = _target_options(args)
+        if args.variation is not None and not 0.0 <= args.variation <= 1.0:
+            raise ValueError(f"--variation must be in 0..1, got {args.variation:g}")
     except SystemExit as ex:  # argparse already printed the message / help
         return int(ex.code or 0)
     except ValueError as ex:
@@ -166,6 +171,7 @@ def main(argv: list[str]) -> int:
         try:
             row.frames, row.outputs = convert_one(path, out_dir, stem, rec, exports=exports, fps=fps,
                                                   steps=args.steps, seed=args.seed, overlap=args.overlap,
+                                                  temperature=args.variation,
                                                   mesh=not args.no_mesh, progress=bars.step,
                                                   tracking_options=tracking_options, gt_options=gt_options,
                                                   log=bars.write, target_options=target_options,
@@ -273,7 +279,8 @@ def _same_file(a: Path, b: Path) -> bool:
 
 
 def convert_one(path: Path, out_dir: Path, stem: str, rec, *, exports: list[str], fps: float,
-                steps: int | None, seed: int, overlap: int | None, mesh: bool = True,
+                steps: int | None, seed: int, overlap: int | None, temperature: float | None = None,
+                mesh: bool = True,
                 progress: Callable[[int, int], None] | None = None,
                 tracking_options: dict[str, str] | None = None,
                 gt_options: dict | None = None,
@@ -307,7 +314,7 @@ def convert_one(path: Path, out_dir: Path, stem: str, rec, *, exports: list[str]
     if same:  # benchmark mode scores the model itself, as python -m model.eval does: no calibration, no cleanup
         finish = pipeline.Finish(calibrate=False, feet=False, pin=False)
     result, raw, cal, report = pipeline.run_take(take, rec, finish or pipeline.Finish(), steps=steps, seed=seed,
-                                                 overlap=overlap, progress=progress)
+                                                 overlap=overlap, temperature=temperature, progress=progress)
     for line in pipeline.finish_lines(take, result, cal, report):
         log(f"{line}" if line.startswith("warning:") else f"cleanup: {path.name}: {line}")
     scene = _fresh_scene(fps)

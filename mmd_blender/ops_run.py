@@ -14,9 +14,9 @@ import bpy
 from .model_api import model
 from . import deps, jobs, pipeline, preferences, rig, takes
 from .ops_import import report_error
-from .properties import RUN_DEVICE_ITEMS
+from .properties import RUN_DEVICE_ITEMS, VARIATION_HELP
 
-_RUN_OPTIONS = ("steps", "seed", "overlap", "device")
+_RUN_OPTIONS = ("steps", "seed", "overlap", "variation", "device")
 
 
 class RunOptions:
@@ -27,6 +27,8 @@ class RunOptions:
     seed: bpy.props.IntProperty(name="Seed", default=0, min=0)
     overlap: bpy.props.IntProperty(name="Window Overlap", default=-1, min=-1,
                                    description="Frames shared by consecutive windows (-1: model default)")
+    variation: bpy.props.FloatProperty(name="Variation", default=-1.0, min=-1.0, max=1.0, precision=2,
+                                       description=VARIATION_HELP)
     device: bpy.props.EnumProperty(name="Device", items=RUN_DEVICE_ITEMS, default="PREFS")
 
 
@@ -69,6 +71,7 @@ class VRMOCAP_OT_run(RunOptions, bpy.types.Operator):
         model.resolve_device(device)
         steps = self.steps or None
         overlap = None if self.overlap < 0 else self.overlap
+        temperature = None if self.variation < 0 else self.variation
         seed = self.seed
         weights = prefs.weights or None
         self._take = take
@@ -82,8 +85,8 @@ class VRMOCAP_OT_run(RunOptions, bpy.types.Operator):
 
         def work(progress, cancel):
             rec = pipeline.reconstructor(weights, device)
-            return pipeline.run_take(take, rec, finish, steps=steps, seed=seed, overlap=overlap, progress=progress,
-                                     cancel=cancel)
+            return pipeline.run_take(take, rec, finish, steps=steps, seed=seed, overlap=overlap,
+                                     temperature=temperature, progress=progress, cancel=cancel)
 
         return jobs.Job(work, name="mmd-run")
 

@@ -55,6 +55,7 @@ class VRMOCAP_PT_main(_Sidebar, bpy.types.Panel):
         col.prop(s, "steps")
         col.prop(s, "seed")
         col.prop(s, "overlap")
+        col.prop(s, "variation")
         col.prop(s, "device")
         col.prop(s, "proxy_mesh")
         row = layout.row()

@@ -280,9 +280,10 @@ def calibrate_take(take: Take, frame_index: int) -> Take:
 
 
 def reconstruct(take: Take, rec: Any, *, steps: int | None = None, seed: int = 0, overlap: int | None = None,
-                progress: Progress | None = None, cancel: threading.Event | None = None,
-                scale: float = 1.0) -> "Motion":
-    """Run the model on a take; raises model.nn.inference.Cancelled when ``cancel`` gets set.
+                temperature: float | None = None, progress: Progress | None = None,
+                cancel: threading.Event | None = None, scale: float = 1.0) -> "Motion":
+    """Run the model on a take; raises model.nn.inference.Cancelled when ``cancel`` gets set. ``steps``,
+    ``overlap``, ``temperature``: None is the model's default.
 
     ``scale`` (model/cleanup/calibrate.py): the model sees the tracking shrunk by 1 / scale (an SMPL-sized
     performer) and the result is that motion on the SMPL skeleton scaled by ``scale`` (Motion.scale), so
@@ -294,7 +295,8 @@ def reconstruct(take: Take, rec: Any, *, steps: int | None = None, seed: int = 0
     if scale != 1.0:
         sparse = sparse.clone()
         sparse[:, 36:54] /= float(scale)  # positions and position velocities (body/features.py)
-    out = rec.run(sparse, steps=steps, seed=seed, overlap=overlap, progress=progress, cancel=cancel)
+    out = rec.run(sparse, steps=steps, seed=seed, overlap=overlap, temperature=temperature, progress=progress,
+                  cancel=cancel)
     return model.Motion(out.local_rot.detach().cpu(), out.trans.detach().cpu() * float(scale), float(out.fps),
                         source=take.name, scale=float(scale))
 

@@ -9,6 +9,8 @@ from .preferences import DEVICE_ITEMS
 from .model_api import model
 
 RUN_DEVICE_ITEMS = [("PREFS", "Preferences", "Use the device set in the add-on preferences"), *DEVICE_ITEMS]
+VARIATION_HELP = ("Sampler noise scale: 0 gives one result whatever the seed (the most accurate), 1 the "
+                  "diffusion's full variety, a different motion per seed (-1: the model's default)")
 COLORMAP_ITEMS = [("VIRIDIS", "Viridis", "Perceptual, dark blue (low error) to yellow (high)"),
                   ("INFERNO", "Inferno", "Perceptual, black (low error) to pale yellow (high)")]
 LEGEND_STEPS = 8  # colour boxes in the panel's legend
@@ -56,6 +58,8 @@ class VRMocapSceneSettings(bpy.types.PropertyGroup):
     seed: bpy.props.IntProperty(name="Seed", default=0, min=0, description="Random seed of the sampler")
     overlap: bpy.props.IntProperty(name="Window Overlap", default=-1, min=-1, soft_max=196,
                                    description="Frames shared by consecutive windows (-1: the model's default)")
+    variation: bpy.props.FloatProperty(name="Variation", default=-1.0, min=-1.0, max=1.0, precision=2,
+                                       description=VARIATION_HELP)
     device: bpy.props.EnumProperty(name="Device", items=RUN_DEVICE_ITEMS, default="PREFS")
     proxy_mesh: bpy.props.BoolProperty(name="Body Mesh", default=True,
                                        description="Add a simple skinned body mesh so the result renders")

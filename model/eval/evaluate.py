@@ -324,6 +324,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--sampler", default=None, help="sampler passed to Reconstructor.run (default: its own)")
     p.add_argument("--overlap", type=int, default=None, help="window overlap passed to Reconstructor.run")
+    p.add_argument("--temperature", type=float, default=None,
+                   help="sampler noise scale passed to Reconstructor.run (default: the weights' own)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--cache", default=None, metavar="DIR",
                    help=f"Bandai cache of model.dataset for bandai[:SPLIT] (default: {DEFAULT_CACHE})")
@@ -368,7 +370,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for name, method in methods.items():
         results[name] = evaluate_takes(method, takes, steps=args.steps, seed=args.seed,
                                        progress=not args.no_progress, desc=name,
-                                       sampler=args.sampler, overlap=args.overlap)
+                                       sampler=args.sampler, overlap=args.overlap, temperature=args.temperature)
     print(metrics.format_table({n: r.metrics for n, r in results.items()}))
     for name, r in results.items():
         if r.failures:

@@ -96,10 +96,15 @@ class Reconstructor:
         return starts
 
     def run(self, sparse: Tensor, *, steps: int | None = None, seed: int = 0, overlap: int | None = None,
-            sampler: str = "ddpm", batch_windows: int = 16,
+            sampler: str = "ddpm", temperature: float | None = None, batch_windows: int = 16,
             progress: Callable[[int, int], None] | None = None,
             cancel: threading.Event | None = None) -> Motion:
-        """sparse (N, 54) at 60 fps -> Motion with N frames (joint positions included)."""
+        """sparse (N, 54) at 60 fps -> Motion with N frames (joint positions included).
+
+        ``temperature`` scales the sampler's noise (the initial sample and every ancestral step), default
+        the weights' own (ModelConfig.temperature): 1 is the trained diffusion, a different motion per
+        seed; lower trades that variety for accuracy; 0 gives one result whatever the seed.
+        """
         if sparse.dim() != 2 or sparse.shape[1] != features.SPARSE_DIM:
             raise InputError(f"sparse input must be (N, {features.SPARSE_DIM}), got {tuple(sparse.shape)}")
         n = sparse.shape[0]
@@ -112,6 +117,9 @@ class Reconstructor:
         overlap = T // 6 if overlap is None else int(overlap)
         if not 0 <= overlap < T:
             raise OptionError(f"overlap must be in 0..{T - 1} frames, got {overlap}")
+        temperature = self.cfg.temperature if temperature is None else temperature
+        if not 0.0 <= float(temperature) <= 1.0:
+            raise OptionError(f"temperature must be in 0..1, got {temperature}")
         sparse = sparse.float()
         pad = max(0, T - n)
         if pad:
@@ -130,6 +138,8 @@ class Reconstructor:
             batch = starts[b0:b0 + batch_windows]
             win, _, turn = model_frame(self.cfg.canonical, torch.stack([sparse[s:s + T] for s in batch]))
             noise = torch.stack([self._window_noise(seed, b0 + i, steps) for i in range(len(batch))], dim=1)
+            if temperature != 1.0:
+                noise = noise * float(temperature)
             x0 = self.diffusion.sample(self.model, win.to(self.device), features.POSE_DIM, steps=steps,
                                        sampler=sampler, noise=noise)
             pose = pose_from_model_frame((x0 * self.std + self.mean).float().cpu(), turn)

@@ -39,6 +39,7 @@ class ModelConfig:
     d_conv: int = 4
     mlp_layers: int = 1                    # feature-mapping MLP blocks before the U-shape
     steps: int = 5                         # sampling steps
+    temperature: float = 1.0               # sampler noise scale used by default (Reconstructor.run)
     scan_path: str = "auto"
     fused: bool = True                     # allow the fused no-grad inference forward (below)
     canonical: bool = False                # inputs/outputs in each window's body-centred frame (body.canonical)

@@ -85,6 +85,7 @@ def read_info(path: str | Path) -> dict:
 _INT_FIELDS = {"latent": (1, 4096), "window": (4, 4096), "d_state": (1, 1024), "expand": (1, 16),
                "d_conv": (1, 64), "mlp_layers": (0, 64), "steps": (1, 1000)}
 _BOOL_FIELDS = ("bidirectional", "spatial", "fused", "canonical")
+_FLOAT_FIELDS = {"temperature": (0.0, 1.0)}
 
 
 def config_from_info(info: dict, path: str | Path = "weights") -> ModelConfig:
@@ -99,6 +100,10 @@ def config_from_info(info: dict, path: str | Path = "weights") -> ModelConfig:
     for k in _BOOL_FIELDS:
         if k in raw and not isinstance(raw[k], bool):
             raise WeightsError(f"must be true or false, got {str(raw[k])[:40]}", path=path, field=f"config.{k}")
+    for k, (lo, hi) in _FLOAT_FIELDS.items():
+        v = raw.get(k, lo)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
+            raise WeightsError(f"must be a number in {lo:g}..{hi:g}, got {str(v)[:40]}", path=path, field=f"config.{k}")
     if "arch" in raw and raw["arch"] not in ("mmd", "mlp"):
         raise WeightsError(f"must be 'mmd' or 'mlp', got {str(raw['arch'])[:40]!r}", path=path, field="config.arch")
     if "scan_path" in raw and not isinstance(raw["scan_path"], str):

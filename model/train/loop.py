@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import math
 import time
@@ -252,8 +253,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--export-dtype", choices=("float32", "float16"), default="float32",
                     help="tensor type of the exported file (float16: half the size, e.g. for assets/)")
     args = ap.parse_args(argv)
+    overrides = {}
+    for kv in args.set:
+        k, _, v = kv.partition("=")
+        overrides[k] = json.loads(v)
     if args.export:
-        print(f"exported {export_checkpoint(args.out, args.export, getattr(torch, args.export_dtype))}")
+        bad = sorted(set(overrides) - set(EXPORT_SETTINGS))
+        if bad:
+            ap.error(f"--set with --export takes only the sampling settings {', '.join(EXPORT_SETTINGS)}, got {', '.join(bad)}")
+        path = export_checkpoint(args.out, args.export, getattr(torch, args.export_dtype), overrides)
+        print(f"exported {path}")
         return 0
 
     if not args.data:
@@ -264,10 +273,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
-    overrides = {}
-    for kv in args.set:
-        k, _, v = kv.partition("=")
-        overrides[k] = json.loads(v)
     datasets = [d.strip() for d in args.datasets.split(",") if d.strip()]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -423,8 +428,14 @@ def load_run(run_dir: str | Path) -> Run:
     return Run(model, ema, cfg, args, datasets, step, mean, std, history)
 
 
-def export_checkpoint(run_dir: str | Path, target: str | Path, dtype: torch.dtype = torch.float32) -> Path:
-    """Export a run's latest checkpoint (e.g. while it is still training): raw or EMA, by validation MPJPE."""
+# config fields an export may change: how the weights are sampled by default, not what they compute
+EXPORT_SETTINGS = ("steps", "temperature")
+
+
+def export_checkpoint(run_dir: str | Path, target: str | Path, dtype: torch.dtype = torch.float32,
+                      settings: dict | None = None) -> Path:
+    """Export a run's latest checkpoint (e.g. while it is still training): raw or EMA, by validation MPJPE;
+    ``settings`` overrides EXPORT_SETTINGS of the stored config (e.g. a temperature chosen on validation)."""
     from ..corpus.dataset import read_splits
     r = load_run(run_dir)
     batches = metric_windows(r.args["data"], read_splits("val", r.datasets), r.config.window,
@@ -432,7 +443,8 @@ def export_checkpoint(run_dir: str | Path, target: str | Path, dtype: torch.dtyp
     model, choice = pick_final_weights(r.model, r.ema, Diffusion(), batches, r.mean, r.std, "cpu")
     minutes = round(trained_seconds(r.history) / 60, 1)
     meta = {**run_meta(r.args, r.datasets, r.step, minutes, choice), "stored_dtype": str(dtype).replace("torch.", "")}
-    return save_weights(target, model, r.config, r.mean, r.std, meta, dtype=dtype)
+    cfg = dataclasses.replace(r.config, **(settings or {}))
+    return save_weights(target, model, cfg, r.mean, r.std, meta, dtype=dtype)
 
 
 def metric_windows(data, stems, window: int, n: int) -> list[tuple[Tensor, Tensor]]:

@@ -87,6 +87,8 @@ def test_usage_errors(addon, capsys):
 
     assert cli.main(["x.csv", "-o", "out", "--export", "obj"]) == 2
     assert "unknown export format" in capsys.readouterr().err
+    assert cli.main(["x.csv", "-o", "out", "--variation", "2"]) == 2
+    assert "--variation must be in 0..1, got 2" in capsys.readouterr().err
     assert cli.main([]) == 2
     assert cli.main(["--help"]) == 0
 

@@ -103,11 +103,13 @@ def test_run_options_from_panel_and_operator(scene, tiny_model, monkeypatch):
 
     monkeypatch.setattr(pipeline, "reconstruct", spy)
     scene.vr_mocap.steps, scene.vr_mocap.seed, scene.vr_mocap.overlap, scene.vr_mocap.device = 3, 7, 4, "CPU"
+    scene.vr_mocap.variation = 0.5
     assert bpy.ops.vrmocap.run() == {"FINISHED"}
-    assert (seen["steps"], seen["seed"], seen["overlap"]) == (3, 7, 4)
+    assert (seen["steps"], seen["seed"], seen["overlap"], seen["temperature"]) == (3, 7, 4, 0.5)
     assert tiny_model.calls[-1][1].lower() == "cpu"
-    assert bpy.ops.vrmocap.run(steps=0, overlap=-1, seed=2) == {"FINISHED"}  # operator values win; 0/-1 = defaults
-    assert (seen["steps"], seen["seed"], seen["overlap"]) == (None, 2, None)
+    # operator values win; 0 / -1 = the model's defaults
+    assert bpy.ops.vrmocap.run(steps=0, overlap=-1, seed=2, variation=-1) == {"FINISHED"}
+    assert (seen["steps"], seen["seed"], seen["overlap"], seen["temperature"]) == (None, 2, None, None)
 
 
 def test_cancel_leaves_no_half_written_action(scene, tiny_model, monkeypatch):

@@ -105,3 +105,9 @@ def test_the_frame_travels_with_the_weights_file(tmp_path):
     with pytest.raises(WeightsError, match="canonical"):
         config_from_info({"config": {**raw, "canonical": "yes"}}, q)
     assert json.loads((tmp_path / "c.json").read_text())["config"]["canonical"] is True
+    # the default sampling temperature travels the same way: missing = 1 (the trained diffusion), checked
+    assert config_from_info({"config": raw}, q).temperature == 1.0
+    assert config_from_info({"config": {**raw, "temperature": 0}}, q).temperature == 0
+    for bad in (1.5, -0.1, "low", True):
+        with pytest.raises(WeightsError, match="temperature"):
+            config_from_info({"config": {**raw, "temperature": bad}}, q)

@@ -116,6 +116,22 @@ def test_inference_is_seeded_and_independent_of_batching():
     assert not torch.allclose(a.local_rot, c.local_rot, atol=1e-3)
 
 
+def test_temperature_scales_the_noise_and_zero_is_seed_free():
+    from model.errors import OptionError
+
+    rec = Reconstructor.random(SMALL)
+    sparse = torch.randn(200, 54) * 0.1
+    a = rec.run(sparse, steps=3, seed=5)
+    assert torch.equal(a.local_rot, rec.run(sparse, steps=3, seed=5, temperature=1.0).local_rot)
+    half = rec.run(sparse, steps=3, seed=5, temperature=0.5)
+    assert not torch.allclose(half.local_rot, a.local_rot, atol=1e-3)
+    z5, z6 = (rec.run(sparse, steps=3, seed=s, temperature=0.0) for s in (5, 6))
+    assert torch.equal(z5.local_rot, z6.local_rot)  # no noise left: the seed does not matter
+    for bad in (-0.1, 1.5):
+        with pytest.raises(OptionError, match="temperature"):
+            rec.run(sparse, temperature=bad)
+
+
 def test_windows_blend_without_seams():
     rec = Reconstructor.random(SMALL)
     starts = rec.window_starts(1000, 16)

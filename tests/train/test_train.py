@@ -31,6 +31,14 @@ def test_train_resume_export(tmp_path, samples_dir):
     assert torch.isfinite(res.local_rot).all()
     exported = train.export_checkpoint(out, tmp_path / "again.safetensors")
     assert read_info(exported)["meta"]["steps"] == 5
+    assert Reconstructor(exported, device="cpu").cfg.temperature == 1.0
+    # an export may set how the weights are sampled by default (a temperature chosen on validation) ...
+    assert train.main(["--out", str(out), "--export", str(tmp_path / "t0.safetensors"), "--set", "temperature=0.0"]) == 0
+    assert Reconstructor(tmp_path / "t0.safetensors", device="cpu").cfg.temperature == 0.0
+    # ... but not what they compute
+    with pytest.raises(SystemExit):
+        train.main(["--out", str(out), "--export", str(tmp_path / "bad.safetensors"), "--set", "latent=32"])
+    assert not (tmp_path / "bad.safetensors").exists()
     from model.train import fit
     report = fit.fit_report(out, windows=4)  # train vs val windows of the checkpoint
     assert report["step"] == 5 and all(report[s]["mpjpe"] > 0 for s in ("train", "val"))

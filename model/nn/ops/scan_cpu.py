@@ -6,8 +6,9 @@ in memory traffic for (L, B, E, N) intermediates). In C the state of a block of 
 cache for the whole sequence. When no compiler is available (e.g. inside a user's Blender), callers
 fall back to the pure-torch path; the result is the same to float rounding.
 
-Besides the scan with its backward (KernelScan) and the training conv + SiLU with its backward
-(KernelConvSiLU, via conv_silu_train), the library holds the no-grad inference kernels that
+Besides the scan with its backward (KernelScan), the training conv + SiLU with its backward
+(KernelConvSiLU, via conv_silu_train) and the training fused scan with its backward (KernelMambaScan, via
+scan_train: dt_proj + softplus, scan, D skip, SiLU(z) gate), the library holds the no-grad inference kernels that
 network.py's fast path runs for a whole Mamba module: module_pre (residual + RMSNorm of every
 direction), conv_silu (depthwise causal conv + SiLU) and scan_fused (dt_proj + softplus, scan, D skip,
 SiLU(z) gate), float32 or bfloat16 in and out.

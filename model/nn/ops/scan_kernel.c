@@ -17,6 +17,8 @@
  * mamba_conv_silu_fwd_train / mamba_conv_silu_bwd are the training (autograd) depthwise causal conv +
  * SiLU of the Mamba layer, float32: x read in place from the in_proj output, the pre-activation
  * recomputed in the backward, the weight and bias gradients reduced over samples in a fixed order.
+ * mamba_scan_train_fwd / mamba_scan_train_bwd are the training twin of mamba_scan_fused (dt_proj +
+ * softplus, scan, D skip, SiLU(z) gate) with its analytic backward (at the end of this file).
  *
  * mamba_conv_silu, mamba_scan_fused and mamba_module_pre are the inference (no-grad) kernels of a
  * Mamba module, for G directions side by side ((G*B) samples, sample s in group s / B): the pre-norm
