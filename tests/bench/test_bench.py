@@ -79,3 +79,14 @@ def test_cuda_request_without_a_gpu_says_so(tmp_path: Path) -> None:
     assert "CUDA was requested but is not available" in res.stdout
     r = json.loads(out.read_text())
     assert r["device_requested"] == "cuda" and r["machine"]["device"] == "cpu" and r["notes"]
+
+
+@pytest.mark.skipif(not __import__("model.nn.ops.scan_cpu", fromlist=["x"]).available(), reason="no C compiler")
+def test_kernel_ab_builds_a_revision_beside_the_current_kernel(tmp_path: Path, monkeypatch) -> None:
+    """model.bench.kernel_ab at HEAD: both builds run the same shapes and agree (same source, same bits)."""
+    from model.bench import kernel_ab
+
+    monkeypatch.setattr(kernel_ab, "SHAPES", [(2, 1, 8, 40, 16, 3)])
+    rows = kernel_ab.compare(kernel_ab.build_at("HEAD", tmp_path), repeats=1)
+    assert [r["dtype"] for r in rows] == ["float32", "bfloat16"]
+    assert all(r["old_ms"] > 0 and r["new_ms"] > 0 and r["max_abs_diff"] == 0 for r in rows)
