@@ -61,3 +61,43 @@ def synthetic_smpl_model(path: Path, kind: str = "smpl", seed: int = 0) -> dict[
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez(path, **data)
     return data
+
+
+def mamba_layer_grads(monkeypatch, kernel: str, usable: str, use: bool, *, G: int = 2, d_model: int = 24,
+                      d_state: int = 5, bf16: bool = False, scan_path: str = "auto"):
+    """One MambaLayer forward + backward on fixed inputs: (output, gradients by name incl. "u", kernel used).
+
+    Calls of ``scan_cpu.<kernel>`` are counted; with ``use`` False, ``scan_cpu.<usable>`` refuses, so the
+    layer takes its torch ops instead (the reference a CPU training kernel is checked against)."""
+    import contextlib
+
+    import torch
+
+    from model.nn import network
+    from model.nn.ops import scan_cpu
+
+    torch.manual_seed(0)
+    layer = network.MambaLayer(d_model, G, d_state=d_state, scan_path=scan_path)
+    u = torch.randn(G, 2, 13, d_model, generator=torch.Generator().manual_seed(1), requires_grad=True)
+    calls = []
+    real = getattr(scan_cpu, kernel)
+    monkeypatch.setattr(scan_cpu, kernel, lambda *a: calls.append(1) or real(*a))
+    if not use:
+        monkeypatch.setattr(scan_cpu, usable, lambda *a: False)
+    with torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else contextlib.nullcontext():
+        y = layer(u)
+    (y.float() ** 2).mean().backward()
+    monkeypatch.undo()
+    grads = {"u": u.grad, **{n: p.grad for n, p in layer.named_parameters()}}
+    return y.detach().float(), grads, bool(calls)
+
+
+def assert_same_training(a, b) -> None:
+    """Two mamba_layer_grads results agree to float rounding (output and every gradient)."""
+    import torch
+
+    (y_a, g_a, _), (y_b, g_b, _) = a, b
+    torch.testing.assert_close(y_a, y_b, rtol=1e-5, atol=1e-5 * y_b.abs().max().item())
+    for name in g_b:
+        torch.testing.assert_close(g_a[name], g_b[name], rtol=1e-4, atol=1e-5 * g_b[name].abs().max().item(),
+                                   msg=lambda m, n=name: f"{n}: {m}")

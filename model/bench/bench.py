@@ -454,7 +454,7 @@ def bench_train(configs: list[tuple[str, ModelConfig]], batch: int, repeats: int
     with the fused kernels off (network.fused_kernels: the unfused step, dt_proj / softplus / gate as torch
     ops around the compiled scan); plus how far one bf16 step's gradient is from fp32's."""
     from ..nn.diffusion import Diffusion
-    from ..train.loop import fk_loss, train_step
+    from ..train.loop import fk_loss, make_optimizer, train_step
 
     paths = {"fp32": (False, True), "bf16": (True, True), "bf16_unfused": (True, False)}  # (bf16, fused)
     rows = []
@@ -470,7 +470,7 @@ def bench_train(configs: list[tuple[str, ModelConfig]], batch: int, repeats: int
         for path in paths:
             torch.manual_seed(0)
             model = build_denoiser(cfg).to(device).train()
-            runs[path] = (model, torch.optim.AdamW(model.parameters(), lr=1e-4))
+            runs[path] = (model, make_optimizer(model, lr=1e-4))
         walls: dict[str, list[float]] = {p: [] for p in paths}
         for i in range(warmup + repeats):
             for path, (model, opt) in runs.items():

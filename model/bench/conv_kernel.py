@@ -17,7 +17,6 @@ import time
 import torch
 import torch.nn.functional as F
 
-from ..nn import network
 from ..nn.diffusion import Diffusion
 from ..nn.network import build_denoiser, named_config
 from ..nn.ops import scan_cpu

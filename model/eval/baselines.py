@@ -29,8 +29,8 @@ from ..errors import InputError, OptionError
 from ..body import features
 from ..body import skeleton
 from ..body.motion import Motion
-from ..body.canonical import head_heading, heading
-from ..geom.rotations import matrix_to_quaternion, quaternion_to_matrix, sixd_to_matrix, yaw_matrix
+from ..body.canonical import head_heading, heading, turn_windows, window_frame
+from ..geom.rotations import matrix_to_quaternion, quaternion_to_matrix, yaw_matrix
 from ..geom.rotations_np import project_to_rotation
 
 Tensor = torch.Tensor
@@ -108,26 +108,20 @@ class MeanPoseBaseline:
             return cls(torch.from_numpy(z["local_rot"]), fps=float(z["fps"]))
 
 
-def window_features(sparse: Tensor, starts: Tensor, window: int, step: int) -> tuple[Tensor, Tensor, Tensor]:
-    """Canonical features of sparse[s : s + window] for each start s.
+def window_features(sparse: Tensor, starts: Tensor, window: int, step: int) -> tuple[Tensor, Tensor]:
+    """Features of sparse[s : s + window : step] for each start s in the frame of the window's middle head
+    (body.canonical.window_frame: heading removed, head over the origin), as a canonical model sees them.
 
-    Returns (features (W, D) float32, reference heading (W,), reference head xy (W, 2)), the reference
-    being the head at the window's middle frame. Per sampled frame: 3 global rotations (6D) turned by
-    -heading, 3 positions relative to the reference head's xy and turned by -heading.
+    Returns (features (W, D) float32, the middle head's heading (W,)). Per sampled frame and device: the
+    turned global rotation (6D) and position.
     """
-    rot = sixd_to_matrix(sparse[:, 0:18].reshape(-1, 3, 6))  # (F, 3, 3, 3)
-    pos = sparse[:, 36:45].reshape(-1, 3, 3)
-    ref = starts + window // 2
-    h = heading(rot[ref, 0])
-    xy = pos[ref, 0, :2]
     idx = starts[:, None] + torch.arange(0, window, step)[None, :]  # (W, T)
-    turn = yaw_matrix(-h)[:, None, None]  # (W, 1, 1, 3, 3)
-    r = turn @ rot[idx]  # (W, T, 3, 3, 3)
-    p = pos[idx].clone()
-    p[..., :2] -= xy[:, None, None, :]
-    p = (turn @ p.unsqueeze(-1)).squeeze(-1)
-    feat = torch.cat([r[..., :, 0], r[..., :, 1], p], dim=-1)  # (W, T, 3, 9)
-    return feat.reshape(len(starts), -1).float(), h, xy
+    mid = sparse[starts + window // 2]                               # (W, 54)
+    yaw, shift = window_frame(mid[:, None])                          # the middle frame as a 1-frame window
+    turned, _ = turn_windows(sparse[idx], None, yaw, shift)          # (W, T, 54)
+    w, t = idx.shape
+    feat = torch.cat([turned[..., 0:18].reshape(w, t, 3, 6), turned[..., 36:45].reshape(w, t, 3, 3)], dim=-1)
+    return feat.reshape(w, -1).float(), head_heading(mid)
 
 
 def agrol_windows(n: int, window: int) -> list[tuple[int, int]]:
@@ -172,7 +166,7 @@ class NearestWindowBaseline:
             rot = m.local_rot.float()
             sparse = features.sparse_from_motion(rot, m.trans.float(), rest.float())
             s = torch.arange(0, n - window + 1, stride)
-            f, h, _ = window_features(sparse, s, window, step)
+            f, h = window_features(sparse, s, window, step)
             feats.append(f)
             heads.append(h)
             starts.append(s + offset)
@@ -198,7 +192,7 @@ class NearestWindowBaseline:
         src = torch.cat([sparse[:1].expand(pad, -1), sparse]) if pad else sparse  # AGRoL pads at the start
         wins = agrol_windows(src.shape[0], w)
         s = torch.tensor([a for a, _ in wins])
-        f, h, _ = window_features(src, s, w, self.step)
+        f, h = window_features(src, s, w, self.step)
         best = self.nearest(f)
         pieces = []
         for (start, keep), b, hq in zip(wins, best.tolist(), h):

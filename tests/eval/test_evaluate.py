@@ -119,6 +119,19 @@ def test_nearest_window_copies_a_matching_training_window(tmp_path):
     torch.testing.assert_close(b2.run(evaluate.sparse_input(test)).local_rot, pred.local_rot)
 
 
+def test_nearest_window_features_are_what_a_canonical_model_sees():
+    from model.body.canonical import to_canonical
+
+    sparse = evaluate.sparse_input(make_motion(200, seed=4, yaw=0.7, shift=(1.0, -2.0)))
+    starts = torch.tensor([0, 37, 104])
+    feats, heading = baselines.window_features(sparse, starts, 96, 4)
+    model_in, _, _ = to_canonical(torch.stack([sparse[s:s + 96] for s in starts]))
+    sub = model_in[:, ::4]                                   # (3, 24, 54)
+    want = torch.cat([sub[..., 0:18].reshape(3, 24, 3, 6), sub[..., 36:45].reshape(3, 24, 3, 3)], dim=-1)
+    torch.testing.assert_close(feats, want.reshape(3, -1).float(), atol=1e-5, rtol=0)
+    assert heading.shape == (3,)
+
+
 def test_nearest_window_handles_any_length():
     b = baselines.NearestWindowBaseline.fit([make_motion(150, seed=7)], stride=8)
     for n in (1, 40, 96, 97, 250):

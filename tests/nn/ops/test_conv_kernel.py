@@ -1,14 +1,13 @@
 """The compiled training conv + SiLU (scan_cpu.conv_silu_train / KernelConvSiLU) equals the torch reference of
 MambaLayer._forward_plain (permute, left pad K-1, depthwise F.conv1d, SiLU), forward and gradients, and a
 MambaLayer trains the same with it as without it (fp32 and CPU bf16 autocast)."""
-import contextlib
 
 import pytest
 import torch
 import torch.nn.functional as F
 
-from model.nn import network
 from model.nn.ops import scan_cpu
+from helpers import assert_same_training, mamba_layer_grads
 
 pytestmark = pytest.mark.skipif(not scan_cpu.available(),
                                 reason=f"compiled kernel unavailable: {scan_cpu.unavailable_reason()}")
@@ -107,32 +106,15 @@ def test_bf16_autocast_input_is_cast_to_float32():
 
 
 def _layer_grads(G, monkeypatch, kernel: bool, bf16: bool = False, scan_path: str = "auto"):
-    torch.manual_seed(0)
-    layer = network.MambaLayer(24, G, d_state=5, scan_path=scan_path)
-    u = torch.randn(G, 2, 13, 24, generator=torch.Generator().manual_seed(1), requires_grad=True)
-    calls = []
-    real = scan_cpu.conv_silu_train
-    monkeypatch.setattr(scan_cpu, "conv_silu_train", lambda *a: calls.append(1) or real(*a))
-    if not kernel:
-        monkeypatch.setattr(scan_cpu, "conv_train_usable", lambda *a: False)
-    ctx = torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
-    with ctx:
-        y = layer(u)
-    (y.float() ** 2).mean().backward()
-    monkeypatch.undo()
-    grads = {"u": u.grad, **{n: p.grad for n, p in layer.named_parameters()}}
-    return y.detach().float(), grads, bool(calls)
+    return mamba_layer_grads(monkeypatch, "conv_silu_train", "conv_train_usable", kernel, G=G, bf16=bf16,
+                             scan_path=scan_path)
 
 
 @pytest.mark.parametrize("G", [1, 2])
 def test_mamba_layer_trains_the_same_with_and_without_the_kernel(G, monkeypatch):
-    y_k, g_k, used = _layer_grads(G, monkeypatch, kernel=True)
-    y_t, g_t, used_t = _layer_grads(G, monkeypatch, kernel=False)
-    assert used and not used_t
-    torch.testing.assert_close(y_k, y_t, rtol=1e-5, atol=1e-5 * y_t.abs().max().item())
-    for name in g_t:
-        torch.testing.assert_close(g_k[name], g_t[name], rtol=1e-4, atol=1e-5 * g_t[name].abs().max().item(),
-                                   msg=lambda m, n=name: f"{n}: {m}")
+    with_kernel, without = _layer_grads(G, monkeypatch, kernel=True), _layer_grads(G, monkeypatch, kernel=False)
+    assert with_kernel[2] and not without[2]
+    assert_same_training(with_kernel, without)
 
 
 def test_mamba_layer_bf16_autocast_matches_loosely(monkeypatch):

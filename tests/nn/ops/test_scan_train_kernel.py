@@ -1,7 +1,6 @@
 """The fused training scan (scan_cpu.scan_train / KernelMambaScan) against the unfused torch ops."""
 from __future__ import annotations
 
-import contextlib
 
 import pytest
 import torch
@@ -9,6 +8,7 @@ import torch.nn.functional as F
 
 from model.nn import network
 from model.nn.ops import scan_cpu
+from helpers import assert_same_training, mamba_layer_grads
 from model.nn.ops.scan import selective_scan
 
 pytestmark = pytest.mark.skipif(not scan_cpu.available(), reason="no C compiler for the CPU kernel")
@@ -104,30 +104,15 @@ def test_bf16_autocast_inputs_are_read_as_bf16_and_stay_close():
 
 
 def _layer(G, monkeypatch, fused: bool, bf16: bool = False):
-    torch.manual_seed(0)
-    layer = network.MambaLayer(40, G, d_state=16)
-    u = torch.randn(G, 2, 13, 40, generator=torch.Generator().manual_seed(1), requires_grad=True)
-    calls = []
-    real = scan_cpu.scan_train
-    monkeypatch.setattr(scan_cpu, "scan_train", lambda *a: calls.append(1) or real(*a))
-    if not fused:
-        monkeypatch.setattr(scan_cpu, "scan_train_usable", lambda *a: False)
-    with torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else contextlib.nullcontext():
-        y = layer(u)
-    (y.float() ** 2).mean().backward()
-    monkeypatch.undo()
-    return y.detach().float(), {"u": u.grad, **{n: p.grad for n, p in layer.named_parameters()}}, bool(calls)
+    return mamba_layer_grads(monkeypatch, "scan_train", "scan_train_usable", fused, G=G, d_model=40, d_state=16,
+                             bf16=bf16)
 
 
 @pytest.mark.parametrize("G", [1, 2])
 def test_mamba_layer_trains_the_same_with_and_without_the_fused_scan(G, monkeypatch):
-    y_f, g_f, used = _layer(G, monkeypatch, fused=True)
-    y_u, g_u, used_u = _layer(G, monkeypatch, fused=False)
-    assert used and not used_u
-    torch.testing.assert_close(y_f, y_u, rtol=1e-5, atol=1e-5 * y_u.abs().max().item())
-    for name in g_u:
-        torch.testing.assert_close(g_f[name], g_u[name], rtol=1e-4, atol=1e-5 * g_u[name].abs().max().item(),
-                                   msg=lambda m, n=name: f"{n}: {m}")
+    fused, unfused = _layer(G, monkeypatch, fused=True), _layer(G, monkeypatch, fused=False)
+    assert fused[2] and not unfused[2]
+    assert_same_training(fused, unfused)
 
 
 def test_mamba_layer_under_bf16_autocast_uses_it(monkeypatch):
