@@ -38,6 +38,7 @@ from ..body import features
 from ..body import skeleton
 from ..body.motion import Motion
 from ..body.canonical import turn_windows
+from ..body.mirror import mirror_pose, mirror_sparse
 from ..geom.rotations import yaw_matrix
 from ..mocap.io import iter_motion_files, load_motion
 from ..paths import SPLITS_DIR
@@ -236,15 +237,20 @@ class WindowSampler:
     split is equally likely to be sampled except within `window` frames of a take's ends; takes
     shorter than `window` are skipped (counted in `skipped_short`). With `augment`, each window gets
     a random yaw about world Z in [0, 2 pi) and a random horizontal shift in [-shift_range,
-    shift_range]^2 metres (see `body.canonical.turn_windows`). Iterating yields one epoch (len(self) batches).
+    shift_range]^2 metres (see `body.canonical.turn_windows`), and with probability `mirror` it is first
+    mirrored left-right (`body.mirror`: the same motion performed by the mirrored body, so a model cannot
+    learn one handedness only). Iterating yields one epoch (len(self) batches).
     """
 
     def __init__(self, cache_dir: str | Path, split: str | Path | Sequence[str] = "train", window: int = 96,
                  batch: int = 64, seed: int = 0, augment: bool = True, splits_dir: str | Path | None = None,
-                 shift_range: float = 1.0) -> None:
+                 shift_range: float = 1.0, mirror: float = 0.0) -> None:
         if window < 1 or batch < 1:
             raise ValueError(f"window and batch must be positive, got window={window}, batch={batch}")
+        if not 0.0 <= mirror <= 1.0:
+            raise ValueError(f"mirror must be a probability in 0..1, got {mirror}")
         self.window, self.batch, self.augment, self.shift_range = window, batch, augment, float(shift_range)
+        self.mirror = float(mirror)
         stems = read_split(split, splits_dir)
         sparse, pose, starts = [], [], []
         self.missing: list[str] = []
@@ -288,6 +294,9 @@ class WindowSampler:
         pick = torch.randint(0, self.starts.numel(), (self.batch,), generator=self.generator)
         idx = self.starts[pick][:, None] + self._steps[None, :]
         sparse, pose = self.sparse[idx], self.pose6d[idx]
+        if self.augment and self.mirror > 0:  # (no draw when off: the stream of earlier runs is kept)
+            flip = torch.rand(self.batch, generator=self.generator) < self.mirror
+            sparse[flip], pose[flip] = mirror_sparse(sparse[flip]), mirror_pose(pose[flip])
         if self.augment:
             yaw = yaw_matrix(torch.rand(self.batch, generator=self.generator) * (2 * math.pi))
             shift = torch.zeros(self.batch, 3)

@@ -244,6 +244,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fk-pos", type=float, default=0.0, help="weight of the FK joint-position L1 loss (m)")
     ap.add_argument("--fk-vel", type=float, default=0.0, help="weight of the FK joint-velocity L1 loss (m/s)")
     ap.add_argument("--bf16", action="store_true", help="bf16 autocast for forward + loss (fp32 master weights)")
+    ap.add_argument("--mirror", type=float, default=0.0, metavar="P",
+                    help="probability that a training window is mirrored left-right (body.mirror); 0: off")
     ap.add_argument("--weight-decay", type=float, default=1e-4)
     ap.add_argument("--ema", type=float, default=0.999)
     ap.add_argument("--steps", type=int, default=200000, help="stop after this many optimiser steps")
@@ -294,7 +296,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.manual_seed(args.seed)
     sampler = WindowSampler(args.data, read_splits("train", datasets), window=cfg.window, batch=args.batch,
-                            seed=args.seed, augment=True)
+                            seed=args.seed, augment=True, mirror=args.mirror)
     val_sampler = WindowSampler(args.data, read_splits("val", datasets), window=cfg.window, batch=args.batch,
                                 seed=99, augment=False)
     val_batches = [val_sampler.sample() for _ in range(8)]
@@ -464,7 +466,7 @@ def run_meta(args: dict, datasets, step: int, minutes: float, choice: dict) -> d
     """Provenance stored in exported weights: data, licence, recipe, steps, CPU-hours."""
     threads = args.get("threads") or torch.get_num_threads()
     keys = ("batch", "lr", "schedule", "warmup", "timesteps", "t_spread", "fk_pos", "fk_vel", "weight_decay",
-            "ema", "config", "init", "bf16")
+            "ema", "config", "init", "bf16", "mirror")
     return {"data": data_note(datasets), "licence": "CC BY-NC 4.0 (non-commercial)", "licence_note": LICENCE_NOTE,
             "steps": step, "train_minutes": minutes, "cpu_hours": round(minutes / 60 * threads, 2),
             "threads": threads, **{k: args.get(k) for k in keys}, **choice}

@@ -129,6 +129,28 @@ def test_augmentation_equals_features_of_the_turned_motion(cache):
     assert math.isclose(float(torch.det(yaw[0])), 1.0)
 
 
+def test_mirror_augmentation_swaps_the_hands_of_the_chosen_windows(cache):
+    _, out, _ = cache
+
+    def hand_distances(x):  # head -> left and right wrist, per frame: blind to the yaw and shift augmentation
+        pos = x[..., 36:45].reshape(*x.shape[:-1], 3, 3)
+        return (pos[..., 1, :] - pos[..., 0, :]).norm(dim=-1), (pos[..., 2, :] - pos[..., 0, :]).norm(dim=-1)
+
+    plain = D.WindowSampler(out, list(TAKES), window=96, batch=16, seed=3, augment=True)
+    off = D.WindowSampler(out, list(TAKES), window=96, batch=16, seed=3, augment=True, mirror=0.0)
+    assert all(torch.equal(a, b) for a, b in zip(plain.sample(), off.sample()))  # off draws nothing extra
+    left, right = hand_distances(torch.stack([plain.sparse[i:i + 96] for i in plain.starts.tolist()]))
+    for p, swapped in ((0.0, False), (1.0, True)):
+        sp, _ = D.WindowSampler(out, list(TAKES), window=96, batch=16, seed=3, augment=True, mirror=p).sample()
+        dl, dr = hand_distances(sp)
+        for b in range(16):
+            want_l, want_r = (right, left) if swapped else (left, right)
+            hit = ((want_l - dl[b]).abs().amax(1) < 1e-4) & ((want_r - dr[b]).abs().amax(1) < 1e-4)
+            assert hit.any(), (p, b)
+    with pytest.raises(ValueError, match="mirror"):
+        D.WindowSampler(out, list(TAKES), window=96, mirror=1.5)
+
+
 def test_load_split_motions(cache, tmp_path):
     _, out, _ = cache
     split = tmp_path / "mine.txt"

@@ -54,7 +54,7 @@ def test_train_resume_export(tmp_path, samples_dir):
     out3 = tmp_path / "run3"
     canon = ["--config", "mmd_tiny", "--set", "canonical=true", "--data", str(cache), "--out", str(out3),
              "--batch", "4", "--threads", "1", "--val-every", "2"]
-    assert train.main(canon + ["--steps", "2"]) == 0 and train.main(canon + ["--steps", "3"]) == 0
+    assert train.main(canon + ["--steps", "2", "--mirror", "0.5"]) == 0 and train.main(canon + ["--steps", "3"]) == 0
     assert read_info(out3 / "final.safetensors")["config"]["canonical"] is True
     assert read_info(out3 / "final.safetensors")["meta"]["steps"] == 3
     rec3 = Reconstructor(out3 / "final.safetensors", device="cpu")
