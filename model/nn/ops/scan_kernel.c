@@ -124,24 +124,16 @@ static inline __attribute__((always_inline)) __m512 exp2_v(__m512 v) {
     return _mm512_scalef_ps(p, k);
 }
 
-#define STATE_STEP(hn, an, d, dx, acc, b, c, n)                                                                 \
-    do {                                                                                                      \
-        __m512 bv_ = _mm512_set1_ps(b), cv_ = _mm512_set1_ps(c);                                              \
-        for (long e_ = 0; e_ < (n); e_ += 16) {                                                               \
-            __m512 a_ = exp2_v(_mm512_mul_ps(_mm512_loadu_ps((d) + e_), _mm512_loadu_ps((an) + e_)));         \
-            __m512 h_ = _mm512_fmadd_ps(a_, _mm512_loadu_ps((hn) + e_), _mm512_mul_ps(_mm512_loadu_ps((dx) + e_), bv_)); \
-            _mm512_storeu_ps((hn) + e_, h_);                                                                  \
-            _mm512_storeu_ps((acc) + e_, _mm512_fmadd_ps(cv_, h_, _mm512_loadu_ps((acc) + e_)));              \
-        }                                                                                                     \
-    } while (0)
-/* STATE_STEP that also stores the step's decays exp2(d[e] * al[e]) to ak (the training backward reuses them). */
+/* ak: where to store the step's decays exp2(d[e] * al[e]) (the training backward reuses them), or a null
+ * pointer (a constant at every call site, so the store compiles away). */
 #define STATE_STEP_KEEP(hn, an, d, dx, acc, b, c, n, ak)                                                        \
     do {                                                                                                      \
+        float *ak_ = (ak);                                                                                    \
         __m512 bv_ = _mm512_set1_ps(b), cv_ = _mm512_set1_ps(c);                                              \
         for (long e_ = 0; e_ < (n); e_ += 16) {                                                               \
             __m512 a_ = exp2_v(_mm512_mul_ps(_mm512_loadu_ps((d) + e_), _mm512_loadu_ps((an) + e_)));         \
             __m512 h_ = _mm512_fmadd_ps(a_, _mm512_loadu_ps((hn) + e_), _mm512_mul_ps(_mm512_loadu_ps((dx) + e_), bv_)); \
-            _mm512_storeu_ps((ak) + e_, a_);                                                                  \
+            if (ak_) _mm512_storeu_ps(ak_ + e_, a_);                                                          \
             _mm512_storeu_ps((hn) + e_, h_);                                                                  \
             _mm512_storeu_ps((acc) + e_, _mm512_fmadd_ps(cv_, h_, _mm512_loadu_ps((acc) + e_)));              \
         }                                                                                                     \
@@ -149,27 +141,18 @@ static inline __attribute__((always_inline)) __m512 exp2_v(__m512 v) {
 #else
 #define STATE_STEP_KEEP(hn, an, d, dx, acc, b, c, n, ak)                                                        \
     do {                                                                                                      \
-        float *hn_ = (hn);                                                                                    \
+        float *hn_ = (hn), *ak_ = (ak);                                                                       \
         const float *an_ = (an);                                                                              \
         for (long e_ = 0; e_ < (n); e_++) {                                                                   \
             float a_ = exp2_fast((d)[e_] * an_[e_]);                                                          \
             float hv_ = a_ * hn_[e_] + (dx)[e_] * (b);                                                        \
-            (ak)[e_] = a_;                                                                                    \
-            hn_[e_] = hv_;                                                                                    \
-            (acc)[e_] += (c) * hv_;                                                                           \
-        }                                                                                                     \
-    } while (0)
-#define STATE_STEP(hn, an, d, dx, acc, b, c, n)                                                                 \
-    do {                                                                                                      \
-        float *hn_ = (hn);                                                                                    \
-        const float *an_ = (an);                                                                              \
-        for (long e_ = 0; e_ < (n); e_++) {                                                                   \
-            float hv_ = exp2_fast((d)[e_] * an_[e_]) * hn_[e_] + (dx)[e_] * (b);                              \
+            if (ak_) ak_[e_] = a_;                                                                            \
             hn_[e_] = hv_;                                                                                    \
             (acc)[e_] += (c) * hv_;                                                                           \
         }                                                                                                     \
     } while (0)
 #endif
+#define STATE_STEP(hn, an, d, dx, acc, b, c, n) STATE_STEP_KEEP(hn, an, d, dx, acc, b, c, n, (float *)0)
 
 #define PF 6  /* time steps to prefetch ahead */
 
@@ -813,16 +796,9 @@ NAME(const float *restrict x, long E, const T *restrict dbc, long sbc, long R, c
         }                                                                                                     \
         for (long e = 0; e < NE; e++) { xv[e] = x[t * E + e]; dx[e] = d[e] * xv[e]; }                         \
         for (long e = 0; e < EB; e++) acc[e] = 0.0f;                                                          \
-        if (as) {                                                                                             \
-            for (long n = 0; n < N; n++) {                                                                    \
-                float b = LD(row[R + n]), c = LD(row[R + N + n]);                                             \
-                STATE_STEP_KEEP(h + n * EB, Al + n * EB, d, dx, acc, b, c, EB, as + (t * N + n) * EB);        \
-            }                                                                                                 \
-        } else {                                                                                              \
-            for (long n = 0; n < N; n++) {                                                                    \
-                float b = LD(row[R + n]), c = LD(row[R + N + n]);                                             \
-                STATE_STEP(h + n * EB, Al + n * EB, d, dx, acc, b, c, EB);                                    \
-            }                                                                                                 \
+        for (long n = 0; n < N; n++) {                                                                        \
+            float b = LD(row[R + n]), c = LD(row[R + N + n]);                                                 \
+            STATE_STEP_KEEP(h + n * EB, Al + n * EB, d, dx, acc, b, c, EB, as ? as + (t * N + n) * EB : as);  \
         }                                                                                                     \
         if (y) {                                                                                              \
             const T *zt = z + t * sz;                                                                         \
