@@ -29,7 +29,7 @@ import re
 import sys
 import time
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Iterator, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -239,12 +239,15 @@ class WindowSampler:
     a random yaw about world Z in [0, 2 pi) and a random horizontal shift in [-shift_range,
     shift_range]^2 metres (see `body.canonical.turn_windows`), and with probability `mirror` it is first
     mirrored left-right (`body.mirror`: the same motion performed by the mirrored body, so a model cannot
-    learn one handedness only). Iterating yields one epoch (len(self) batches).
+    learn one handedness only). `shares` (e.g. {"bandai1": 0.33}) draws that fraction of the windows from
+    each named dataset, uniformly over its starts; datasets it does not name share the rest in proportion to
+    their starts (a small dataset is otherwise seen as rarely as it is small: Bandai-1 is 7 % of the frames).
+    Iterating yields one epoch (len(self) batches).
     """
 
     def __init__(self, cache_dir: str | Path, split: str | Path | Sequence[str] = "train", window: int = 96,
                  batch: int = 64, seed: int = 0, augment: bool = True, splits_dir: str | Path | None = None,
-                 shift_range: float = 1.0, mirror: float = 0.0) -> None:
+                 shift_range: float = 1.0, mirror: float = 0.0, shares: Mapping[str, float] | None = None) -> None:
         if window < 1 or batch < 1:
             raise ValueError(f"window and batch must be positive, got window={window}, batch={batch}")
         if not 0.0 <= mirror <= 1.0:
@@ -281,6 +284,33 @@ class WindowSampler:
         self.starts = torch.from_numpy(np.concatenate(starts))
         self.generator = torch.Generator().manual_seed(seed)
         self._steps = torch.arange(window)
+        self.shares: dict[str, float] | None = None
+        if shares:
+            self._set_shares(dict(shares), [np.full(len(st), i) for i, st in enumerate(starts)])
+
+    def _set_shares(self, shares: dict[str, float], take_of_start: list[np.ndarray]) -> None:
+        """Group the starts by dataset (sorted, with offsets) and fix each group's probability."""
+        names = [dataset_of(stem) for stem in self.stems]
+        found = sorted(set(names))
+        unknown = sorted(set(shares) - set(found))
+        if unknown:
+            raise ValueError(f"shares name {', '.join(unknown)}, which has no take here (datasets: {', '.join(found)})")
+        if any(not 0.0 < v <= 1.0 for v in shares.values()) or sum(shares.values()) > 1.0 + 1e-9:
+            raise ValueError(f"shares must be fractions in (0, 1] summing to at most 1, got {shares}")
+        group = np.array([found.index(n) for n in names])[np.concatenate(take_of_start)]
+        order = np.argsort(group, kind="stable")
+        counts = np.bincount(group, minlength=len(found))
+        rest = [d for d in found if d not in shares]
+        left = 1.0 - sum(shares.values())
+        if rest and left <= 1e-9:
+            raise ValueError(f"shares {shares} leave nothing for {', '.join(rest)}")
+        rest_starts = sum(int(counts[found.index(d)]) for d in rest)
+        prob = [shares[d] if d in shares else left * counts[i] / rest_starts for i, d in enumerate(found)]
+        self.starts = self.starts[torch.from_numpy(order)]
+        self._group_count = torch.from_numpy(counts)
+        self._group_offset = torch.from_numpy(np.concatenate([[0], np.cumsum(counts)[:-1]]))
+        self._group_prob = torch.tensor(prob, dtype=torch.float64)
+        self.shares = {d: float(p) for d, p in zip(found, prob)}
 
     @property
     def num_frames(self) -> int:
@@ -291,7 +321,12 @@ class WindowSampler:
 
     def sample(self) -> tuple[Tensor, Tensor]:
         """One batch (sparse (B, W, 54), pose6d (B, W, 132))."""
-        pick = torch.randint(0, self.starts.numel(), (self.batch,), generator=self.generator)
+        if self.shares is None:
+            pick = torch.randint(0, self.starts.numel(), (self.batch,), generator=self.generator)
+        else:  # a dataset by its share, then a start of it uniformly
+            g = torch.multinomial(self._group_prob, self.batch, replacement=True, generator=self.generator)
+            u = torch.rand(self.batch, generator=self.generator, dtype=torch.float64)
+            pick = self._group_offset[g] + (u * self._group_count[g]).long().clamp_max(self._group_count[g] - 1)
         idx = self.starts[pick][:, None] + self._steps[None, :]
         sparse, pose = self.sparse[idx], self.pose6d[idx]
         if self.augment and self.mirror > 0:  # (no draw when off: the stream of earlier runs is kept)

@@ -246,6 +246,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--bf16", action="store_true", help="bf16 autocast for forward + loss (fp32 master weights)")
     ap.add_argument("--mirror", type=float, default=0.0, metavar="P",
                     help="probability that a training window is mirrored left-right (body.mirror); 0: off")
+    ap.add_argument("--share", nargs="*", default=[], metavar="DATASET=FRACTION",
+                    help="fraction of the training windows drawn from a dataset (e.g. bandai1=0.33); the others "
+                         "share the rest by frames; default: every frame equally likely")
     ap.add_argument("--weight-decay", type=float, default=1e-4)
     ap.add_argument("--ema", type=float, default=0.999)
     ap.add_argument("--steps", type=int, default=200000, help="stop after this many optimiser steps")
@@ -253,6 +256,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--val-every", type=int, default=250)
     ap.add_argument("--val-minutes", type=float, default=5.0, help="validation MPJPE every this many minutes")
     ap.add_argument("--val-windows", type=int, default=128)
+    ap.add_argument("--val-per-dataset", type=int, default=0, metavar="N",
+                    help="with several datasets, also validation MPJPE on N fixed windows of each; 0: off")
     ap.add_argument("--ckpt-every", type=int, default=250)
     ap.add_argument("--device", default="auto")
     ap.add_argument("--seed", type=int, default=0)
@@ -282,6 +287,10 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
     datasets = [d.strip() for d in args.datasets.split(",") if d.strip()]
+    try:
+        shares = {k: float(v) for k, _, v in (kv.partition("=") for kv in args.share)}
+    except ValueError:
+        ap.error(f"--share takes DATASET=FRACTION, got {' '.join(args.share)}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / "checkpoint.safetensors"
@@ -296,15 +305,22 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.manual_seed(args.seed)
     sampler = WindowSampler(args.data, read_splits("train", datasets), window=cfg.window, batch=args.batch,
-                            seed=args.seed, augment=True, mirror=args.mirror)
+                            seed=args.seed, augment=True, mirror=args.mirror, shares=shares or None)
     val_sampler = WindowSampler(args.data, read_splits("val", datasets), window=cfg.window, batch=args.batch,
                                 seed=99, augment=False)
     val_batches = [val_sampler.sample() for _ in range(8)]
     metric_batches = metric_windows(args.data, read_splits("val", datasets), cfg.window, args.val_windows)
+    per_dataset = {}
+    for d in datasets if args.val_per_dataset and len(datasets) > 1 else ():
+        try:
+            per_dataset[d] = metric_windows(args.data, read_splits("val", [d]), cfg.window, args.val_per_dataset)
+        except ValueError as e:  # no validation take of this dataset in the cache
+            print(f"no per-dataset validation for {d}: {e}")
 
     model = build_denoiser(cfg).to(device)
     print(f"{cfg.arch} ({args.config}): {count_parameters(model) / 1e6:.2f} M parameters on {device}; "
-          f"{sampler.num_frames} training frames from {', '.join(datasets)}")
+          f"{sampler.num_frames} training frames from {', '.join(datasets)}"
+          + (", drawn " + ", ".join(f"{d} {p:.0%}" for d, p in sampler.shares.items()) if sampler.shares else ""))
     opt = make_optimizer(model, args.lr, args.weight_decay)
     diffusion = Diffusion()
     history: list = []
@@ -340,10 +356,13 @@ def main(argv: list[str] | None = None) -> int:
 
     def validate() -> None:
         m = window_metrics(model, diffusion, metric_batches, mean, std, device)
+        each = {d: window_metrics(model, diffusion, b, mean, std, device)["mpjpe"] for d, b in per_dataset.items()}
         history.append({"step": step, "time": elapsed0 + time.time() - t0, "val_mpjpe": m["mpjpe"],
-                        "val_mpjre": m["mpjre"], "val_jitter": m["jitter"], "lr": opt.param_groups[0]["lr"]})
+                        "val_mpjre": m["mpjre"], "val_jitter": m["jitter"], "lr": opt.param_groups[0]["lr"],
+                        **{f"val_mpjpe_{d}": v for d, v in each.items()}})
         tqdm.write(f"step {step} ({(elapsed0 + time.time() - t0) / 60:.1f} min): val MPJPE {m['mpjpe']:.2f} cm, "
-                   f"MPJRE {m['mpjre']:.2f} deg, jitter {m['jitter']:.1f}")
+                   f"MPJRE {m['mpjre']:.2f} deg, jitter {m['jitter']:.1f}"
+                   + "".join(f"; {d} {v:.2f} cm" for d, v in each.items()))
 
     running = None
     bar = tqdm(total=args.steps, initial=step, desc="train", unit="step", dynamic_ncols=True, mininterval=10)
@@ -466,7 +485,7 @@ def run_meta(args: dict, datasets, step: int, minutes: float, choice: dict) -> d
     """Provenance stored in exported weights: data, licence, recipe, steps, CPU-hours."""
     threads = args.get("threads") or torch.get_num_threads()
     keys = ("batch", "lr", "schedule", "warmup", "timesteps", "t_spread", "fk_pos", "fk_vel", "weight_decay",
-            "ema", "config", "init", "bf16", "mirror")
+            "ema", "config", "init", "bf16", "mirror", "share")
     return {"data": data_note(datasets), "licence": "CC BY-NC 4.0 (non-commercial)", "licence_note": LICENCE_NOTE,
             "steps": step, "train_minutes": minutes, "cpu_hours": round(minutes / 60 * threads, 2),
             "threads": threads, **{k: args.get(k) for k in keys}, **choice}

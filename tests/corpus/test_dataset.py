@@ -151,6 +151,28 @@ def test_mirror_augmentation_swaps_the_hands_of_the_chosen_windows(cache):
         D.WindowSampler(out, list(TAKES), window=96, mirror=1.5)
 
 
+def test_dataset_shares_draw_that_fraction_of_the_windows(cache, tmp_path):
+    _, out, _ = cache
+    mixed = tmp_path / "cache"
+    shutil.copytree(out, mixed)
+    shutil.copy(mixed / "takes" / f"{TAKES[1]}.npz", mixed / "takes" / "dataset-1_run_active_001.npz")
+    stems = [TAKES[0], "dataset-1_run_active_001"]  # 450 starts of Bandai-2, 40 of Bandai-1
+    plain = D.WindowSampler(mixed, stems, window=96, batch=2000, seed=3, augment=False)
+    assert plain.shares is None
+    for shares, want in (({"bandai1": 0.75}, 0.75), ({"bandai1": 0.2, "bandai2": 0.8}, 0.2), (None, 40 / 490)):
+        s = D.WindowSampler(mixed, stems, window=96, batch=2000, seed=3, augment=False, shares=shares)
+        sp, po = s.sample()
+        row = torch.cdist(sp[:, 0], s.sparse).argmin(1)  # the first frame of each window in the stacked takes
+        assert torch.equal(s.sparse[row], sp[:, 0])
+        assert row.max() <= 545 + 135 - 96 and not ((row > 545 - 96) & (row < 545)).any()  # whole windows only
+        assert abs(float((row >= 545).double().mean()) - want) < 0.04, shares
+    assert D.WindowSampler(mixed, stems, window=96, shares={"bandai1": 0.75}).shares == {"bandai1": 0.75, "bandai2": 0.25}
+    for bad, msg in (({"bandai3": 0.5}, "bandai3"), ({"bandai1": 0.7, "bandai2": 0.6}, "at most 1"),
+                     ({"bandai1": 1.0}, "nothing for bandai2"), ({"bandai1": 0.0}, "fractions")):
+        with pytest.raises(ValueError, match=msg):
+            D.WindowSampler(mixed, stems, window=96, shares=bad)
+
+
 def test_load_split_motions(cache, tmp_path):
     _, out, _ = cache
     split = tmp_path / "mine.txt"

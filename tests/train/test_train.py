@@ -46,8 +46,12 @@ def test_train_resume_export(tmp_path, samples_dir):
     # and step count come from the file, the optimiser restarts
     out2 = tmp_path / "run2"
     more = ["--data", str(cache), "--out", str(out2), "--batch", "4", "--threads", "1", "--val-every", "2"]
-    assert train.main(more + ["--init", str(out / "final.safetensors"), "--steps", "7"]) == 0
+    assert train.main(more + ["--init", str(out / "final.safetensors"), "--steps", "7", "--share", "bandai2=1.0",
+                              "--val-per-dataset", "4"]) == 0  # (the sample cache has no Bandai-1 take)
     meta = read_info(out2 / "final.safetensors")["meta"]
+    assert meta["share"] == ["bandai2=1.0"]
+    with pytest.raises(SystemExit):
+        train.main(more + ["--steps", "8", "--share", "bandai2"])
     assert meta["steps"] == 7 and meta["init"] == str(out / "final.safetensors") and meta["cpu_hours"] >= 0
     assert read_info(out2 / "final.safetensors")["config"] == read_info(out / "final.safetensors")["config"]
     # a model in the window frame trains, resumes and runs the same way; the frame is in its file
