@@ -5,14 +5,14 @@ result) after, in this order:
 
 1. **Head**: the root is moved so the head joint sits exactly on the tracked head joint, and the head
    bone takes the tracked orientation (a local rotation of the neck's child only).
-2. **Hands**: two-bone IK on each arm (shoulder -> elbow -> wrist, the elbow staying in the plane the
-   model put it in) puts the wrist on the tracked wrist; the hand takes the tracked orientation. A
+2. **Hands**: two-bone IK on each arm (shoulder -> elbow -> wrist; the elbow flexes about the hinge axis
+   the model gave it, the shoulder swings the arm) puts the wrist on the tracked wrist; the hand takes the tracked orientation. A
    target beyond reach leaves the arm straight, pointing at it.
 3. **Feet** (``feet=True``): contacts are found per foot from the predicted foot joint's speed
    (smoothed over 0.1 s: < 0.6 m/s to enter, > 0.9 m/s to leave) and height (its sole within 8 cm of
    the floor), kept if they last 0.15 s; gaps under 0.1 s are closed. During a contact the ankle and
    the toe-base joint are pinned where the foot was on average (median), at most 3 cm above the floor
-   and never below it; two-bone IK on the leg (hip -> knee -> ankle, knee in the model's plane) reaches
+   and never below it; two-bone IK on the leg (hip -> knee -> ankle, the knee a hinge as the elbow) reaches
    the ankle, the ankle turns to reach the toe. The pin blends in over the 0.1 s before a contact and
    out over the 0.1 s after it. Out of contact the feet are only kept out of the floor.
 
@@ -36,6 +36,7 @@ from ..errors import OptionError
 from ..geom.rotations_np import rotation_between
 
 __all__ = ["CleanupOptions", "CleanupReport", "clean_motion", "cleanup_metrics", "sole_height", "foot_contacts", "fk_np",
+           "targets_from_sparse",
            "FLOOR_CLEARANCE", "FEET", "ARMS", "LEGS"]
 
 # (ankle, toe base) joints of the left and right foot; (shoulder, elbow, wrist) / (hip, knee, ankle) chains
@@ -112,27 +113,6 @@ def fk_np(local: np.ndarray, trans: np.ndarray, rest: np.ndarray) -> tuple[np.nd
 
 def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
-
-
-def _two_bone(a: np.ndarray, b: np.ndarray, target: np.ndarray, l1: float, l2: float) -> tuple[np.ndarray, np.ndarray]:
-    """Joint positions (N, 3): root a, current middle b -> new middle and end for an end at ``target``
-    (clamped to the reach), the middle staying in the plane of (a, b, target)."""
-    d_vec = target - a
-    d = np.linalg.norm(d_vec, axis=-1)
-    d = np.clip(d, abs(l1 - l2) + 1e-6, l1 + l2 - 1e-6)
-    u = _unit(d_vec)
-    side = b - a
-    v = side - np.sum(side * u, axis=-1, keepdims=True) * u
-    bad = np.linalg.norm(v, axis=-1) < 1e-6
-    if bad.any():  # straight limb: bend towards any perpendicular
-        ref = np.where(np.abs(u[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-        v[bad] = np.cross(u[bad], ref[bad])
-    v = _unit(v)
-    cos_a = (l1 ** 2 + d ** 2 - l2 ** 2) / (2 * l1 * d)
-    sin_a = np.sqrt(np.clip(1 - cos_a ** 2, 0, 1))
-    mid = a + l1 * (cos_a[:, None] * u + sin_a[:, None] * v)
-    end = a + d[:, None] * u
-    return mid, end
 
 
 def _slerp_dir(u: np.ndarray, v: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -218,25 +198,40 @@ def _twist_chest(local: np.ndarray, trans: np.ndarray, rest: np.ndarray, targets
 
 def _solve_chain(local: np.ndarray, glob: np.ndarray, pos: np.ndarray, chain: tuple[int, int, int],
                  target: np.ndarray, rest: np.ndarray, frames: np.ndarray | None = None) -> np.ndarray:
-    """Rotate the chain's first two joints (in place in ``local``) so its end reaches ``target`` (N, 3)
-    where ``frames`` (bool mask, default all). Returns the end's residual distance (N,)."""
+    """Two-bone IK, in place in ``local``, where ``frames`` (bool mask, default all): the chain's end
+    reaches ``target`` (N, 3), clamped to the reach. The middle joint is a hinge: it flexes about its own
+    axis in the model's pose (the normal of the limb's plane) until the end is at the target's distance;
+    then the first joint swings the limb (minimal rotation) to point at the target. Twist and the bend's
+    plane are the model's. (Moving the middle joint within the plane of (root, middle, target) instead,
+    as before, also turned the elbow about the other axes: Bandai-2 validation MPJRE with the cleanup
+    3.16 -> 2.82 deg, MPJPE 2.94 -> 2.83 cm.) Returns the end's residual distance (N,)."""
     j0, j1, j2 = chain
     sel = np.ones(len(local), dtype=bool) if frames is None else frames
     if not sel.any():
         return np.zeros(len(local))
     off = _offsets(rest)
     l1, l2 = float(np.linalg.norm(off[j1])), float(np.linalg.norm(off[j2]))
-    a, b, c = pos[sel, j0], pos[sel, j1], pos[sel, j2]
-    mid, end = _two_bone(a, b, target[sel], l1, l2)
-    parent = glob[sel, skeleton.PARENTS[j0]]
-    g0 = glob[sel, j0]
-    g0n = rotation_between(b - a, mid - a) @ g0
-    g1 = g0n @ local[sel, j1]
-    g1n = rotation_between(g1 @ off[j2], end - mid) @ g1
-    local[sel, j0] = np.swapaxes(parent, -1, -2) @ g0n
+    a, b, c, t = pos[sel, j0], pos[sel, j1], pos[sel, j2], target[sel]
+    d = np.clip(np.linalg.norm(t - a, axis=-1), abs(l1 - l2) + 1e-6, l1 + l2 - 1e-6)
+    normal = np.cross(a - b, c - b)
+    straight = np.linalg.norm(normal, axis=-1) < 1e-9
+    if straight.any():  # no plane to bend in: any perpendicular
+        u = _unit(c - a)
+        ref = np.where(np.abs(u[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+        normal[straight] = np.cross(u[straight], ref[straight])
+    normal = _unit(normal)
+    phi = np.arccos(np.clip(np.sum(_unit(a - b) * _unit(c - b), axis=-1), -1.0, 1.0))  # the joint's inner angle
+    phi_new = np.arccos(np.clip((l1 ** 2 + l2 ** 2 - d ** 2) / (2 * l1 * l2), -1.0, 1.0))
+    flex = _axis_angle(normal, phi_new - phi)
+    g1 = flex @ glob[sel, j1]
+    c_new = b + (flex @ (c - b)[..., None])[..., 0]
+    swing = rotation_between(c_new - a, t - a)
+    g0n = swing @ glob[sel, j0]
+    g1n = swing @ g1
+    local[sel, j0] = np.swapaxes(glob[sel, skeleton.PARENTS[j0]], -1, -2) @ g0n
     local[sel, j1] = np.swapaxes(g0n, -1, -2) @ g1n
     res = np.zeros(len(local))
-    res[sel] = np.linalg.norm(end - target[sel], axis=-1)
+    res[sel] = np.abs(np.linalg.norm(t - a, axis=-1) - d)
     return res
 
 
@@ -336,6 +331,17 @@ def _weights(contact: np.ndarray, ramp: int) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------------------
+
+def targets_from_sparse(sparse: torch.Tensor) -> np.ndarray:
+    """The (N, 3, 4, 4) head / left wrist / right wrist transforms ``clean_motion`` pins, from the model's
+    (N, 54) tracking input (global 6D rotations and positions: model.body.features)."""
+    from ..geom.rotations import sixd_to_matrix
+    sp = sparse.detach().cpu().double()
+    out = np.tile(np.eye(4), (sp.shape[0], 3, 1, 1))
+    out[:, :, :3, :3] = sixd_to_matrix(sp[:, :18].reshape(-1, 3, 6)).numpy()
+    out[:, :, :3, 3] = sp[:, 36:45].reshape(-1, 3, 3).numpy()
+    return out
+
 
 def clean_motion(motion: Motion, targets: np.ndarray | None = None, options: CleanupOptions | None = None
                  ) -> tuple[Motion, CleanupReport]:

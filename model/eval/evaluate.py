@@ -125,8 +125,11 @@ def reconstruct(method: Method, gt_motion: Motion, *, steps: int | None = None, 
 
 def evaluate_takes(method: Method, takes: Iterable[TakeRef], *, steps: int | None = None, seed: int = 0,
                    progress: bool = True, desc: str = "evaluate", log: Callable[[str], None] | None = None,
-                   **run_kwargs: Any) -> EvalResult:
-    """Reconstruct and score every take; failures are logged and skipped."""
+                   cleanup: Any = None, **run_kwargs: Any) -> EvalResult:
+    """Reconstruct and score every take; failures are logged and skipped.
+
+    ``cleanup`` (model.cleanup.CleanupOptions) scores the result after the add-on's cleanup, pinned to the
+    take's own tracking (floor z = 0, SMPL size: the ground truth's), instead of the method's raw output."""
     takes = list(takes)
     per_seq: list[tuple[str, dict[str, float]]] = []
     per_joint: list[np.ndarray] = []
@@ -137,6 +140,9 @@ def evaluate_takes(method: Method, takes: Iterable[TakeRef], *, steps: int | Non
         try:
             gt = take.load()
             recon = reconstruct(method, gt, steps=steps, seed=seed, **run_kwargs)
+            if cleanup is not None:
+                from ..cleanup.clean import clean_motion, targets_from_sparse
+                recon = clean_motion(recon, targets_from_sparse(sparse_input(gt)), cleanup)[0]
             m = evaluate_motion(recon, gt)
             pj = joint_errors(recon, gt).mean(axis=0)
         except KeyboardInterrupt:
@@ -326,6 +332,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overlap", type=int, default=None, help="window overlap passed to Reconstructor.run")
     p.add_argument("--temperature", type=float, default=None,
                    help="sampler noise scale passed to Reconstructor.run (default: the weights' own)")
+    p.add_argument("--cleanup", action="store_true",
+                   help="score after the add-on's default cleanup (head and hands pinned to the tracking, "
+                        "feet planted on z = 0), not the raw output")
     p.add_argument("--device", default="cpu")
     p.add_argument("--cache", default=None, metavar="DIR",
                    help=f"Bandai cache of model.dataset for bandai[:SPLIT] (default: {DEFAULT_CACHE})")
@@ -338,6 +347,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--per-sequence", action="store_true", help="also print every take's MPJPE / jitter")
     p.add_argument("--no-progress", action="store_true")
     return p
+
+
+def _cleanup_options() -> Any:
+    from ..cleanup.clean import CleanupOptions
+    return CleanupOptions()
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -370,7 +384,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     for name, method in methods.items():
         results[name] = evaluate_takes(method, takes, steps=args.steps, seed=args.seed,
                                        progress=not args.no_progress, desc=name,
-                                       sampler=args.sampler, overlap=args.overlap, temperature=args.temperature)
+                                       sampler=args.sampler, overlap=args.overlap, temperature=args.temperature,
+                                       cleanup=_cleanup_options() if args.cleanup else None)
     print(metrics.format_table({n: r.metrics for n, r in results.items()}))
     for name, r in results.items():
         if r.failures:

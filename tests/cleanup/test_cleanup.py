@@ -106,6 +106,34 @@ def test_feet_planted_on_the_floor_head_and_wrists_on_target(take, s):
     assert gt_pos.shape[0] == pos.shape[0]
 
 
+def test_limb_ik_flexes_the_middle_joint_about_its_own_hinge(take):
+    """The elbow / knee only flexes about the axis it bends about in the model's pose (the limb's plane
+    keeps its place on the upper bone), the end reaches the target, the other joints do not move."""
+    from model.cleanup import clean as C
+    bad = sliding(take, amp_deg=12.0)
+    local = bad.local_rot.double().numpy().copy()
+    trans = bad.trans.double().numpy()
+    rest = bad.rest_joints(torch.float64).numpy()
+    pos, glob = fk_np(local, trans, rest)
+    gt_pos = fk_np(take.local_rot.double().numpy(), trans, rest)[0]  # the same pelvis: every target in reach
+    for chain in C.ARMS + C.LEGS:
+        j0, j1, j2 = chain
+        before = local.copy()
+        res = C._solve_chain(local, glob, pos, chain, gt_pos[:, j2], rest)
+        new_pos, _ = fk_np(local, trans, rest)
+        assert res.max() < 2e-6 and np.abs(new_pos[:, j2] - gt_pos[:, j2]).max() < 2e-6  # (the 1e-6 reach margin)
+        assert np.array_equal(np.delete(local, [j0, j1], axis=1), np.delete(before, [j0, j1], axis=1))
+        # the middle joint's change is a turn about the hinge axis seen from the upper bone
+        change = np.swapaxes(before[:, j1], -1, -2) @ local[:, j1]
+        hinge_world = np.cross(pos[:, j0] - pos[:, j1], pos[:, j2] - pos[:, j1])
+        hinge = (np.swapaxes(glob[:, j1], -1, -2) @ hinge_world[..., None])[..., 0]
+        hinge /= np.linalg.norm(hinge, axis=-1, keepdims=True)
+        turned = np.abs(np.einsum("nij,nj->ni", change, hinge) - hinge).max(axis=1)
+        assert turned.max() < 1e-6  # the hinge axis is the turn's fixed direction
+        assert np.abs(np.arccos(np.clip((np.trace(change, axis1=1, axis2=2) - 1) / 2, -1, 1))).max() > 0.01
+        pos, glob = fk_np(local, trans, rest)
+
+
 def test_switches_and_floor(take):
     gt = scaled(take, 1.0)
     bad = sliding(gt)

@@ -159,6 +159,15 @@ def test_evaluate_takes_skips_failures_and_averages():
     assert r.metrics["mpjpe"] == pytest.approx(mean_of_two)
 
 
+def test_evaluate_takes_after_the_cleanup_scores_the_pinned_result():
+    from model.cleanup.clean import CleanupOptions
+    b = baselines.MeanPoseBaseline.fit([make_motion(60, seed=9)])
+    takes = [evaluate.TakeRef("a", lambda: make_motion(50, seed=10))]
+    raw = evaluate.evaluate_takes(b, takes, progress=False).metrics
+    pinned = evaluate.evaluate_takes(b, takes, progress=False, cleanup=CleanupOptions(feet=False)).metrics
+    assert raw["hand_pe"] > 5.0 and pinned["hand_pe"] < 0.2 * raw["hand_pe"]  # the hands go to the tracking
+
+
 def test_cli_baselines_json_and_png(tmp_path, monkeypatch, capsys):
     data = {"train": [make_motion(200, seed=s, name=f"train{s}") for s in (12, 13)],
             "test": [make_motion(120, seed=14, name="test14"), make_motion(130, seed=15, name="test15")]}
@@ -182,6 +191,9 @@ def test_cli_baselines_json_and_png(tmp_path, monkeypatch, capsys):
     assert rc == 0
     res = json.loads(out.read_text())
     assert set(res) == {"mean_pose", "nearest"} and list(res["nearest"]) == list(metrics.RESULT_KEYS)
+    assert evaluate.main(["--baseline", "mean_pose", "--data", "bandai:test", "--json", str(out), "--no-progress",
+                          "--cleanup"]) == 0
+    assert json.loads(out.read_text())["hand_pe"] < 0.5 * res["mean_pose"]["hand_pe"]
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
