@@ -68,7 +68,9 @@ def mamba_layer_grads(monkeypatch, kernel: str, usable: str, use: bool, *, G: in
     """One MambaLayer forward + backward on fixed inputs: (output, gradients by name incl. "u", kernel used).
 
     Calls of ``scan_cpu.<kernel>`` are counted; with ``use`` False, ``scan_cpu.<usable>`` refuses, so the
-    layer takes its torch ops instead (the reference a CPU training kernel is checked against)."""
+    layer takes its torch ops instead (the reference a CPU training kernel is checked against). Unless the
+    kernel is mamba_inner_train itself, that one-node path (which runs the conv and scan kernels inside)
+    is refused, so the layer calls the kernel under test on its own."""
     import contextlib
 
     import torch
@@ -84,6 +86,8 @@ def mamba_layer_grads(monkeypatch, kernel: str, usable: str, use: bool, *, G: in
     monkeypatch.setattr(scan_cpu, kernel, lambda *a: calls.append(1) or real(*a))
     if not use:
         monkeypatch.setattr(scan_cpu, usable, lambda *a: False)
+    if kernel != "mamba_inner_train":
+        monkeypatch.setattr(scan_cpu, "inner_train_usable", lambda *a: False)
     with torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else contextlib.nullcontext():
         y = layer(u)
     (y.float() ** 2).mean().backward()

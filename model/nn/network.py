@@ -229,24 +229,31 @@ class MambaLayer(nn.Module):
 
     def _forward_plain(self, u: Tensor) -> Tensor:
         """The training forward (autograd, any device, any scan path), in torch ops except for the scan
-        path's kernels and, on the CPU with a kernel scan path, the conv + SiLU (scan_cpu.conv_silu_train:
-        the same values to float rounding without the permute/pad copies) and, unless self.fused is off,
-        everything from dt_proj to the gate (scan_cpu.scan_train); the torch code below them is the reference.
+        path's kernels and, on the CPU with a kernel scan path, everything from the conv to the gate in one
+        autograd node (scan_cpu.mamba_inner_train), or with self.fused off the conv + SiLU alone
+        (scan_cpu.conv_silu_train: the same values to float rounding without the permute/pad copies); the
+        torch code below them is the reference. (scan_cpu.scan_train, dt_proj to the gate, is the fused
+        path's middle piece where the conv kernel cannot run.)
         """
         G, B, L, _ = u.shape
         E, N, R = self.E, self.N, self.R
         xz = self.in_proj(u)                                        # (G, B, L, 2E)
+        kernels = u.device.type == "cpu" and self.scan_path in ("auto", "fast", "kernel")
+        if kernels and self.fused and scan_cpu.inner_train_usable(xz, self.conv_weight, self.conv_bias, R, N):
+            # conv + SiLU, x_proj, dt_proj, softplus, the scan, the D skip and the SiLU(z) gate in one node
+            y = scan_cpu.mamba_inner_train(xz, E, self.conv_weight, self.conv_bias, self.x_proj.weight, R,
+                                           self.dt_proj.weight, self.dt_proj.bias, -torch.exp(self.A_log),
+                                           self.D)                  # (G, B, L, E) float32
+            return self.out_proj(y)
         x, z = xz[..., :E], xz[..., E:]
-        if (u.device.type == "cpu" and self.scan_path in ("auto", "fast", "kernel")
-                and scan_cpu.conv_train_usable(xz, self.conv_weight, self.conv_bias)):
+        if kernels and scan_cpu.conv_train_usable(xz, self.conv_weight, self.conv_bias):
             x = scan_cpu.conv_silu_train(xz, E, self.conv_weight, self.conv_bias)  # (G, B, L, E) float32
         else:
             x = x.permute(1, 0, 3, 2).reshape(B, G * E, L)          # depthwise causal conv over time
             x = F.conv1d(F.pad(x, (self.conv_weight.shape[-1] - 1, 0)), self.conv_weight, self.conv_bias, groups=G * E)
             x = F.silu(x).reshape(B, G, E, L).permute(1, 0, 3, 2)   # (G, B, L, E)
         dbc = self.x_proj(x)                                        # (G, B, L, R + 2N)
-        if (self.fused and u.device.type == "cpu" and self.scan_path in ("auto", "fast", "kernel")
-                and scan_cpu.scan_train_usable(x, dbc, xz, R, N)):
+        if self.fused and kernels and scan_cpu.scan_train_usable(x, dbc, xz, R, N):
             # dt_proj, softplus, the scan, the D skip and the SiLU(z) gate in one kernel pair
             y = scan_cpu.scan_train(x, dbc, R, self.dt_proj.weight, self.dt_proj.bias, -torch.exp(self.A_log),
                                     self.D, xz)                     # (G, B, L, E) float32

@@ -101,7 +101,7 @@ def load() -> ctypes.CDLL | None:
         lib.mamba_scan_fused.argtypes = [p, p, n, n, p, p, p, p, p, n, p] + [n] * 10
         lib.mamba_module_pre.argtypes = [p, n, n, n, p, n, n, n, p, p, ctypes.c_float, p, p] + [n] * 6
         lib.mamba_conv_silu_fwd_train.argtypes = [p, n, p, p, p] + [n] * 5
-        lib.mamba_conv_silu_bwd.argtypes = [p, n] + [p] * 4 + [n] + [p] * 3 + [n] * 5
+        lib.mamba_conv_silu_bwd.argtypes = [p, n] + [p] * 4 + [n] + [p] * 3 + [n] * 6
         lib.mamba_scan_train_fwd.argtypes = [p, p, n, n, p, p, p, p, p, n, p] + [n] * 6
         lib.mamba_scan_train_bwd.argtypes = [p, p, n, n, p, p, p, p, p, n, p, p, p, n] + [p] * 8 + [n] * 6
         for fn in (lib.scan_forward, lib.scan_backward, lib.mamba_conv_silu, lib.mamba_scan_fused,
@@ -207,7 +207,7 @@ class KernelConvSiLU(torch.autograd.Function):
         gsrc, gw, gb = torch.empty(G, B, L, W), torch.empty_like(w), torch.empty_like(b)
         part = torch.empty(G * B, E, K + 1)  # per-sample sums of gw, gbias: reduced in a fixed order
         load().mamba_conv_silu_bwd(_ptr(src), ctx.sx, _ptr(w), _ptr(b), _ptr(gy), _ptr(gsrc), W, _ptr(gw), _ptr(gb),
-                                   _ptr(part), G, B, L, E, K)
+                                   _ptr(part), G, B, L, E, K, 1)
         return gsrc, None, gw, gb
 
 
@@ -218,7 +218,8 @@ class KernelMambaScan(torch.autograd.Function):
 
     x (G, B, L, E) float32; dbc (G, B, L, R + 2N): x_proj's output (dt_in, B, C); W (G, R, E), dtb
     (G, 1, E): dt_proj; A (G, E, N); D (G, E); xz (G, B, L, 2E): in_proj's output, z = its second half,
-    read in place. dbc and xz are float32 or both bfloat16 (bf16 autocast). -> y (G, B, L, E) float32.
+    read in place. dbc and xz are float32 or both bfloat16 (bf16 autocast). -> y (G, B, L, E) float32, or
+    bfloat16 with bfloat16 dbc and xz (out_proj's bf16 matmul would round it so anyway).
     Why: see mamba_scan_train_fwd in scan_kernel.c (the unfused torch ops are the reference).
     The backward returns xz's gradient with zeros in the first half (the conv's part comes separately).
     """
@@ -232,7 +233,7 @@ class KernelMambaScan(torch.autograd.Function):
         x = _io(x, torch.float32)
         dbc, xz = _io(dbc, dtype), _io(xz, dtype)
         W32, b32, A32, D32 = (_io(t, torch.float32) for t in (W, dtb.reshape(G, E), A, D))
-        y = torch.empty(G, B, L, E)
+        y = torch.empty(G, B, L, E, dtype=dtype)
         load().mamba_scan_train_fwd(_ptr(x), _ptr(dbc), dbc.shape[-1], R, _ptr(W32), _ptr(b32), _ptr(A32), _ptr(D32),
                                     _ptr(xz[..., E:]), 2 * E, _ptr(y), G, B, L, E, N, int(dtype == torch.bfloat16))
         ctx.save_for_backward(x, dbc, W32, b32, A32, D32, xz)
@@ -244,7 +245,7 @@ class KernelMambaScan(torch.autograd.Function):
         x, dbc, W, dtb, A, D, xz = ctx.saved_tensors
         G, B, L, E = x.shape
         N, R, P = A.shape[-1], ctx.R, dbc.shape[-1]
-        gy = _io(gy, torch.float32)
+        gy = _io(gy, dbc.dtype)
         gx, gxz, gdbc = torch.empty_like(x), torch.empty(G, B, L, 2 * E), torch.empty(G, B, L, P)
         gW, gdtb, gA, gD = torch.empty_like(W), torch.empty_like(dtb), torch.empty_like(A), torch.empty_like(D)
         nblk = (E + _EB - 1) // _EB
@@ -254,6 +255,82 @@ class KernelMambaScan(torch.autograd.Function):
                                     _ptr(gdtb), _ptr(gA), _ptr(gD), _ptr(part), _ptr(wpart), _ptr(apart),
                                     G, B, L, E, N, int(dbc.dtype == torch.bfloat16))
         return gx, gdbc, None, gW, gdtb.reshape(ctx.dtb_shape), gA, gD, gxz
+
+
+class KernelMambaInner(torch.autograd.Function):
+    """Everything of a Mamba mixer between in_proj and out_proj in one autograd node (what mamba_ssm's
+    mamba_inner_fn is on CUDA): x = SiLU(conv(xz[..., :E])), dbc = x W_x (x_proj, a torch bmm in
+    ``mm_dtype``: bfloat16 under bf16 autocast), then KernelMambaScan's y. Float32 arithmetic in the
+    kernels; the same values as KernelConvSiLU -> x_proj -> KernelMambaScan through autograd, bit for bit.
+
+    xz (G, B, L, 2E) float32 or bfloat16; conv_w (G*E, K), conv_b (G*E,); Wx (G, E, R + 2N); W, dtb, A, D
+    as KernelMambaScan -> y (G, B, L, E) as KernelMambaScan's.
+    Why: autograd between the three pieces zero-fills a (G, B, L, 2E) gradient per half of xz and sums the
+    two, casts x's two gradients and adds them; here the scan's and the conv's backward kernels write
+    their halves of one xz gradient buffer and x_proj's input gradient is added straight into the scan's.
+    """
+
+    @staticmethod
+    def forward(ctx, xz: Tensor, E: int, conv_w: Tensor, conv_b: Tensor, Wx: Tensor, R: int, W: Tensor, dtb: Tensor,
+                A: Tensor, D: Tensor, mm_dtype: torch.dtype) -> Tensor:
+        G, B, L, _ = xz.shape
+        N, K, P = A.shape[-1], conv_w.shape[-1], Wx.shape[-1]
+        lib = load()
+        src, sx = _rows(xz if xz.dtype == torch.float32 else xz[..., :E].float())
+        cw, cb = conv_w.contiguous(), conv_b.contiguous()
+        x = torch.empty(G, B, L, E)
+        lib.mamba_conv_silu_fwd_train(_ptr(src), sx, _ptr(cw), _ptr(cb), _ptr(x), G, B, L, E, K)
+        xm, Wm = x.to(mm_dtype), Wx.to(mm_dtype)
+        dbc = torch.bmm(xm.view(G, B * L, E), Wm).view(G, B, L, P)
+        dtype = dbc.dtype if dbc.dtype == xz.dtype and dbc.dtype in _IO_DTYPES else torch.float32
+        dbc, xzs = _io(dbc, dtype), _io(xz, dtype)
+        W32, b32, A32, D32 = (_io(t, torch.float32) for t in (W, dtb.reshape(G, E), A, D))
+        y = torch.empty(G, B, L, E, dtype=dtype)
+        lib.mamba_scan_train_fwd(_ptr(x), _ptr(dbc), P, R, _ptr(W32), _ptr(b32), _ptr(A32), _ptr(D32),
+                                 _ptr(xzs[..., E:]), 2 * E, _ptr(y), G, B, L, E, N, int(dtype == torch.bfloat16))
+        ctx.save_for_backward(src, cw, cb, x, xm, Wm, dbc, W32, b32, A32, D32, xzs)
+        ctx.sx, ctx.R, ctx.dtb_shape = sx, R, dtb.shape
+        return y
+
+    @staticmethod
+    def backward(ctx, gy: Tensor):
+        src, cw, cb, x, xm, Wm, dbc, W, dtb, A, D, xzs = ctx.saved_tensors
+        G, B, L, E = x.shape
+        N, R, P, K = A.shape[-1], ctx.R, dbc.shape[-1], cw.shape[-1]
+        lib = load()
+        gy = _io(gy, dbc.dtype)
+        gx, gxz, gdbc = torch.empty_like(x), torch.empty(G, B, L, 2 * E), torch.empty(G, B, L, P)
+        gW, gdtb, gA, gD = torch.empty_like(W), torch.empty_like(dtb), torch.empty_like(A), torch.empty_like(D)
+        nblk = (E + _EB - 1) // _EB
+        part, wpart, apart = torch.empty(G * B * nblk, L, P), torch.empty(G * B, E, R + 2), torch.empty(G * B, E, N)
+        lib.mamba_scan_train_bwd(_ptr(x), _ptr(dbc), P, R, _ptr(W), _ptr(dtb), _ptr(A), _ptr(D), _ptr(xzs[..., E:]),
+                                 2 * E, _ptr(gy), _ptr(gx), _ptr(gxz[..., E:]), 2 * E, _ptr(gdbc), _ptr(gW),
+                                 _ptr(gdtb), _ptr(gA), _ptr(gD), _ptr(part), _ptr(wpart), _ptr(apart),
+                                 G, B, L, E, N, int(dbc.dtype == torch.bfloat16))
+        gm = gdbc.to(Wm.dtype).view(G, B * L, P)                 # x_proj's backward, as autograd's bmm
+        gx += torch.bmm(gm, Wm.transpose(1, 2)).view(G, B, L, E)
+        gWx = torch.bmm(xm.view(G, B * L, E).transpose(1, 2), gm).float()
+        gcw, gcb = torch.empty_like(cw), torch.empty_like(cb)
+        cpart = torch.empty(G * B, E, K + 1)
+        lib.mamba_conv_silu_bwd(_ptr(src), ctx.sx, _ptr(cw), _ptr(cb), _ptr(gx), _ptr(gxz), 2 * E, _ptr(gcw),
+                                _ptr(gcb), _ptr(cpart), G, B, L, E, K, 0)
+        return gxz, None, gcw, gcb, gWx, None, gW, gdtb.reshape(ctx.dtb_shape), gA, gD, None
+
+
+def inner_train_usable(xz: Tensor, conv_w: Tensor, conv_b: Tensor, R: int, N: int) -> bool:
+    """mamba_inner_train can run: conv_silu_train and scan_train both can (xz float32, or any float dtype
+    under CPU autocast)."""
+    return conv_train_usable(xz, conv_w, conv_b) and R <= _RMAX and N <= MAX_STATE
+
+
+def mamba_inner_train(xz: Tensor, E: int, conv_w: Tensor, conv_b: Tensor, Wx: Tensor, R: int, dt_weight: Tensor,
+                      dt_bias: Tensor, A: Tensor, D: Tensor) -> Tensor:
+    """(scan(x, softplus(dt_proj(dt_in)), A, B, C) + D x) * SiLU(z) with x = SiLU(conv(xz[..., :E])) and
+    (dt_in, B, C) = x_proj(x), autograd through KernelMambaInner; conv_w (G*E, 1, K). Check
+    inner_train_usable first."""
+    mm = cpu_autocast_dtype() or torch.float32
+    return KernelMambaInner.apply(xz, E, conv_w.reshape(conv_w.shape[0], -1), conv_b, Wx, R, dt_weight, dt_bias,
+                                  A, D, mm)
 
 
 def scan_train_usable(x: Tensor, dbc: Tensor, xz: Tensor, R: int, N: int) -> bool:

@@ -530,14 +530,16 @@ void mamba_conv_silu_fwd_train(const float *x, long sx, const float *w, const fl
 }
 
 /* gy (G*B, L, E) -> gx, gw (G*E, K), gbias (G*E); part: scratch (G*B, E, K+1). gx: (G*B, L, sgx), sgx >= E,
- * its columns E.. set to 0: with sgx = 2E it is the whole gradient of the in_proj output xz (z's part
- * comes separately), so autograd needs no zero-filled slice_backward for x. */
+ * its columns E.. set to 0 if zero_rest: with sgx = 2E it is the whole gradient of the in_proj output xz
+ * (z's part comes separately), so autograd needs no zero-filled slice_backward for x; without zero_rest
+ * they are left alone (mamba_scan_train_bwd wrote z's part there: one buffer, no sum of halves). */
 void mamba_conv_silu_bwd(const float *x, long sx, const float *w, const float *bias, const float *gy, float *gx,
-                         long sgx, float *gw, float *gbias, float *part, long G, long B, long L, long E, long K) {
+                         long sgx, float *gw, float *gbias, float *part, long G, long B, long L, long E, long K,
+                         long zero_rest) {
     long nblk = num_blocks(E);
 #pragma omp parallel
     {
-        if (sgx > E) {  /* columns apart from the items' */
+        if (sgx > E && zero_rest) {  /* columns apart from the items' (unless another kernel writes them) */
 #pragma omp for schedule(static) nowait
             for (long r = 0; r < G * B * L; r++) memset(gx + r * sgx + E, 0, sizeof(float) * (sgx - E));
         }
@@ -761,11 +763,11 @@ void mamba_module_pre(const void *h, long hb, long ht, long hc, const float *r, 
  * any thread count. */
 #define RMAX 32  /* dt_proj rank (ceil(d_model / 16)) held on the stack: scan_cpu checks R <= RMAX */
 
-#define DEFINE_TRAIN_FWD(NAME, T, LD, DTP)                                                                          \
+#define DEFINE_TRAIN_FWD(NAME, T, LD, ST, DTP)                                                                      \
 static inline __attribute__((always_inline)) void                                                               \
 NAME(const float *restrict x, long E, const T *restrict dbc, long sbc, long R, const float *restrict W,        \
      const float *restrict dtb, const float *restrict A, const float *restrict D, const T *restrict z, long sz, \
-     float *restrict y, long L, float *restrict hs, float *restrict as, float *restrict accs,                 \
+     T *restrict y, long L, float *restrict hs, float *restrict as, float *restrict accs,                 \
      float *restrict ds, float *restrict sps, long NE, long N) {                                              \
     float h[NMAX * EB], Al[NMAX * EB];                                                                        \
     float dx[EB], xv[EB], acc[EB], Dv[EB], bv[EB], p[EB];                                                     \
@@ -802,8 +804,8 @@ NAME(const float *restrict x, long E, const T *restrict dbc, long sbc, long R, c
         }                                                                                                     \
         if (y) {                                                                                              \
             const T *zt = z + t * sz;                                                                         \
-            float *yt = y + t * E;                                                                            \
-            for (long e = 0; e < NE; e++) yt[e] = (acc[e] + Dv[e] * xv[e]) * silu(LD(zt[e]));                 \
+            T *yt = y + t * E;                                                                                \
+            for (long e = 0; e < NE; e++) yt[e] = ST((acc[e] + Dv[e] * xv[e]) * silu(LD(zt[e])));             \
         }                                                                                                     \
         if (hs) {                                                                                             \
             memcpy(hs + t * N * EB, h, sizeof(float) * N * EB);                                               \
@@ -913,7 +915,7 @@ bwd_state_rows(long N, float *restrict gh, float *restrict gA, const float *rest
 static inline __attribute__((always_inline)) void                                                               \
 NAME(const float *restrict x, long E, const T *restrict dbc, long sbc, long R, const float *restrict W,        \
      const float *restrict dtb, const float *restrict A, const float *restrict D, const T *restrict z, long sz, \
-     const float *restrict gy, float *restrict gx, float *restrict gz, long sgz, float *restrict part,        \
+     const T *restrict gy, float *restrict gx, float *restrict gz, long sgz, float *restrict part,            \
      float *restrict wpart, float *restrict apart, long L, float *restrict scratch, long NE, long N) {       \
     float *hs = scratch, *as = hs + L * N * EB, *accs = as + L * N * EB, *ds = accs + L * EB,                 \
           *sps = ds + L * EB;                                                                                 \
@@ -935,16 +937,16 @@ NAME(const float *restrict x, long E, const T *restrict dbc, long sbc, long R, c
         const T *row = dbc + t * sbc, *zt = z + t * sz;                                                       \
         if (t >= PF) {                                                                                        \
             prefetch_row(x + (t - PF) * E, NE * 4);                                                           \
-            prefetch_row(gy + (t - PF) * E, NE * 4);                                                          \
+            prefetch_row(gy + (t - PF) * E, NE * sizeof(T));                                                  \
             prefetch_row(z + (t - PF) * sz, NE * sizeof(T));                                                  \
             prefetch_row(gx + (t - PF) * E, NE * 4);                                                          \
             prefetch_row(gz + (t - PF) * sgz, NE * 4);                                                        \
         }                                                                                                     \
         const float *d = ds + t * EB, *sp = sps + t * EB, *ac = accs + t * EB;                                \
         const float *ht = hs + t * N * EB, *an1 = t + 1 < L ? as + (t + 1) * N * EB : none;                   \
-        const float *gyt = gy + t * E;                                                                        \
+        const T *gyt = gy + t * E;                                                                            \
         for (long e = 0; e < NE; e++) {                                                                       \
-            float zv = LD(zt[e]), sg = 1.0f / (1.0f + exp_fast(-zv)), gv = gyt[e];                            \
+            float zv = LD(zt[e]), sg = 1.0f / (1.0f + exp_fast(-zv)), gv = LD(gyt[e]);                        \
             xv[e] = x[t * E + e];                                                                             \
             g[e] = gv * zv * sg;                                 /* dL/d(scan y) = gy SiLU(z) */              \
             gz[t * sgz + e] = gv * (ac[e] + Dv[e] * xv[e]) * sg * (1.0f + zv * (1.0f - sg));                  \
@@ -978,8 +980,8 @@ NAME(const float *restrict x, long E, const T *restrict dbc, long sbc, long R, c
     }                                                                                                         \
 }
 
-DEFINE_TRAIN_FWD(train_fwd_f32, float, LD_F32, dt_proj_f32)
-DEFINE_TRAIN_FWD(train_fwd_bf16, bf16, LD_BF16, dt_proj_bf16)
+DEFINE_TRAIN_FWD(train_fwd_f32, float, LD_F32, ST_F32, dt_proj_f32)
+DEFINE_TRAIN_FWD(train_fwd_bf16, bf16, LD_BF16, ST_BF16, dt_proj_bf16)
 DEFINE_TRAIN_BWD(train_bwd_f32, train_fwd_f32, float, LD_F32)
 DEFINE_TRAIN_BWD(train_bwd_bf16, train_fwd_bf16, bf16, LD_BF16)
 
@@ -991,8 +993,9 @@ DEFINE_TRAIN_BWD(train_bwd_bf16, train_fwd_bf16, bf16, LD_BF16)
         else FN(__VA_ARGS__, ne, N);                                                                          \
     } while (0)
 
+/* y (S, L, E) in the dtype of dbc and z (is_bf16: bfloat16, which out_proj's bf16 matmul reads as it is). */
 void mamba_scan_train_fwd(const float *x, const void *dbc, long sbc, long R, const float *W, const float *dtb,
-                          const float *A, const float *D, const void *z, long sz, float *y,
+                          const float *A, const float *D, const void *z, long sz, void *y,
                           long G, long B, long L, long E, long N, long is_bf16) {
     long nblk = num_blocks(E);
 #pragma omp parallel
@@ -1004,21 +1007,22 @@ void mamba_scan_train_fwd(const float *x, const void *dbc, long sbc, long R, con
             long o = s * L * E + e0;
             if (is_bf16) TRAIN_DISPATCH(train_fwd_bf16, ne, N, x + o, E, (const bf16 *)dbc + s * L * sbc, sbc, R,
                                         W + g * R * E + e0, dtb + g * E + e0, A + (g * E + e0) * N, D + g * E + e0,
-                                        (const bf16 *)z + s * L * sz + e0, sz, y + o, L, NULL, NULL, NULL, ds, NULL);
+                                        (const bf16 *)z + s * L * sz + e0, sz, (bf16 *)y + o, L, NULL, NULL, NULL, ds,
+                                        NULL);
             else TRAIN_DISPATCH(train_fwd_f32, ne, N, x + o, E, (const float *)dbc + s * L * sbc, sbc, R,
                                 W + g * R * E + e0, dtb + g * E + e0, A + (g * E + e0) * N, D + g * E + e0,
-                                (const float *)z + s * L * sz + e0, sz, y + o, L, NULL, NULL, NULL, ds, NULL);
+                                (const float *)z + s * L * sz + e0, sz, (float *)y + o, L, NULL, NULL, NULL, ds, NULL);
         }
         free(ds);
     }
 }
 
-/* gy (S, L, E) float32 -> gx (S, L, E); gz: rows sgz apart (the gradient of xz, sgz = 2E, pointing at
- * column E: columns 0..E-1 of each row are set to 0 here, the conv's gradient comes separately);
- * gdbc (S, L, R + 2N); gW (G, R, E); gdtb, gD (G, E); gA (G, E, N); all float32.
+/* gy (S, L, E), float32 or bfloat16 as y (is_bf16) -> gx (S, L, E); gz: rows sgz apart (the gradient of
+ * xz, sgz = 2E, pointing at column E: columns 0..E-1 of each row are set to 0 here, the conv's gradient
+ * comes separately); gdbc (S, L, R + 2N); gW (G, R, E); gdtb, gD (G, E); gA (G, E, N); all float32.
  * part: scratch (S * nblk, L, R + 2N); wpart: (S, E, R + 2); apart: (S, E, N). */
 void mamba_scan_train_bwd(const float *x, const void *dbc, long sbc, long R, const float *W, const float *dtb,
-                          const float *A, const float *D, const void *z, long sz, const float *gy, float *gx,
+                          const float *A, const float *D, const void *z, long sz, const void *gy, float *gx,
                           float *gz, long sgz, float *gdbc, float *gW, float *gdtb, float *gA, float *gD,
                           float *part, float *wpart, float *apart, long G, long B, long L, long E, long N,
                           long is_bf16) {
@@ -1037,11 +1041,11 @@ void mamba_scan_train_bwd(const float *x, const void *dbc, long sbc, long R, con
             float *pp = part + item * L * P, *wp = wpart + (s * E + e0) * (R + 2), *ap = apart + (s * E + e0) * N;
             if (is_bf16) TRAIN_DISPATCH(train_bwd_bf16, ne, N, x + o, E, (const bf16 *)dbc + s * L * sbc, sbc, R,
                                         W + g * R * E + e0, dtb + g * E + e0, A + (g * E + e0) * N, D + g * E + e0,
-                                        (const bf16 *)z + s * L * sz + e0, sz, gy + o, gx + o,
+                                        (const bf16 *)z + s * L * sz + e0, sz, (const bf16 *)gy + o, gx + o,
                                         gz + s * L * sgz + e0, sgz, pp, wp, ap, L, scratch);
             else TRAIN_DISPATCH(train_bwd_f32, ne, N, x + o, E, (const float *)dbc + s * L * sbc, sbc, R,
                                 W + g * R * E + e0, dtb + g * E + e0, A + (g * E + e0) * N, D + g * E + e0,
-                                (const float *)z + s * L * sz + e0, sz, gy + o, gx + o,
+                                (const float *)z + s * L * sz + e0, sz, (const float *)gy + o, gx + o,
                                 gz + s * L * sgz + e0, sgz, pp, wp, ap, L, scratch);
         }
         free(scratch);

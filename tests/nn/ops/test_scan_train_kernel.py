@@ -93,9 +93,10 @@ def test_bf16_autocast_inputs_are_read_as_bf16_and_stay_close():
         assert scan_cpu.scan_train_usable(ins[0], dbc16, xz16, R, N)
         y = scan_cpu.scan_train(ins[0], dbc16, R, ins[2], ins[3], ins[4], ins[5], xz16)
     ref = reference(ins[0], ins[1], R, *ins[2:])
-    assert y.dtype == torch.float32 and rel(y, ref) < 1e-2
+    assert y.dtype == torch.bfloat16 and rel(y, ref) < 1e-2  # y as out_proj's bf16 matmul reads it
+    gy = gy.bfloat16()  # and its gradient as that matmul's backward gives it
     g = torch.autograd.grad(y, ins, gy)
-    g_ref = torch.autograd.grad(ref, ins, gy)
+    g_ref = torch.autograd.grad(ref, ins, gy.float())
     for name, a, b in zip(NAMES, g, g_ref):
         assert a.dtype == torch.float32
         assert F.cosine_similarity(a.flatten(), b.flatten(), dim=0) > 0.9999, name
