@@ -100,8 +100,8 @@ def load() -> ctypes.CDLL | None:
         lib.mamba_conv_silu.argtypes = [p, n, p, p, p] + [n] * 7
         lib.mamba_scan_fused.argtypes = [p, p, n, n, p, p, p, p, p, n, p] + [n] * 10
         lib.mamba_module_pre.argtypes = [p, n, n, n, p, n, n, n, p, p, ctypes.c_float, p, p] + [n] * 6
-        lib.mamba_conv_silu_fwd_train.argtypes = [p, n, p, p, p] + [n] * 5
-        lib.mamba_conv_silu_bwd.argtypes = [p, n] + [p] * 4 + [n] + [p] * 3 + [n] * 6
+        lib.mamba_conv_silu_fwd_train.argtypes = [p, n, p, p, p, p] + [n] * 6
+        lib.mamba_conv_silu_bwd.argtypes = [p, n] + [p] * 4 + [n] + [p] * 3 + [n] * 7
         lib.mamba_scan_train_fwd.argtypes = [p, p, n, n, p, p, p, p, p, n, p] + [n] * 6
         lib.mamba_scan_train_bwd.argtypes = [p, p, n, n, p, p, p, p, p, n, p, p, p, n] + [p] * 8 + [n] * 6
         for fn in (lib.scan_forward, lib.scan_backward, lib.mamba_conv_silu, lib.mamba_scan_fused,
@@ -193,7 +193,7 @@ class KernelConvSiLU(torch.autograd.Function):
         src, sx = _rows(src)
         w, b = weight.contiguous(), bias.contiguous()
         y = torch.empty(G, B, L, E)
-        load().mamba_conv_silu_fwd_train(_ptr(src), sx, _ptr(w), _ptr(b), _ptr(y), G, B, L, E, w.shape[1])
+        load().mamba_conv_silu_fwd_train(_ptr(src), sx, _ptr(w), _ptr(b), _ptr(y), None, G, B, L, E, w.shape[1], 0)
         ctx.save_for_backward(src, w, b)
         ctx.sx, ctx.E = sx, E
         return y
@@ -207,7 +207,7 @@ class KernelConvSiLU(torch.autograd.Function):
         gsrc, gw, gb = torch.empty(G, B, L, W), torch.empty_like(w), torch.empty_like(b)
         part = torch.empty(G * B, E, K + 1)  # per-sample sums of gw, gbias: reduced in a fixed order
         load().mamba_conv_silu_bwd(_ptr(src), ctx.sx, _ptr(w), _ptr(b), _ptr(gy), _ptr(gsrc), W, _ptr(gw), _ptr(gb),
-                                   _ptr(part), G, B, L, E, K, 1)
+                                   _ptr(part), G, B, L, E, K, 1, 0)
         return gsrc, None, gw, gb
 
 
@@ -261,7 +261,9 @@ class KernelMambaInner(torch.autograd.Function):
     """Everything of a Mamba mixer between in_proj and out_proj in one autograd node (what mamba_ssm's
     mamba_inner_fn is on CUDA): x = SiLU(conv(xz[..., :E])), dbc = x W_x (x_proj, a torch bmm in
     ``mm_dtype``: bfloat16 under bf16 autocast), then KernelMambaScan's y. Float32 arithmetic in the
-    kernels; the same values as KernelConvSiLU -> x_proj -> KernelMambaScan through autograd, bit for bit.
+    kernels; the same values as KernelConvSiLU -> x_proj -> KernelMambaScan through autograd: bit for bit in
+    float32, to float rounding (1e-8) with a bfloat16 xz, which the conv reads as it is (no float32 copy)
+    while writing x in float32 for the scan and in bfloat16 for the x_proj matmul.
 
     xz (G, B, L, 2E) float32 or bfloat16; conv_w (G*E, K), conv_b (G*E,); Wx (G, E, R + 2N); W, dtb, A, D
     as KernelMambaScan -> y (G, B, L, E) as KernelMambaScan's.
@@ -276,11 +278,13 @@ class KernelMambaInner(torch.autograd.Function):
         G, B, L, _ = xz.shape
         N, K, P = A.shape[-1], conv_w.shape[-1], Wx.shape[-1]
         lib = load()
-        src, sx = _rows(xz if xz.dtype == torch.float32 else xz[..., :E].float())
+        src, sx = _rows(xz if xz.dtype in _IO_DTYPES else xz[..., :E].float())  # x read in place
         cw, cb = conv_w.contiguous(), conv_b.contiguous()
         x = torch.empty(G, B, L, E)
-        lib.mamba_conv_silu_fwd_train(_ptr(src), sx, _ptr(cw), _ptr(cb), _ptr(x), G, B, L, E, K)
-        xm, Wm = x.to(mm_dtype), Wx.to(mm_dtype)
+        xm = torch.empty(G, B, L, E, dtype=torch.bfloat16) if mm_dtype == torch.bfloat16 else None
+        lib.mamba_conv_silu_fwd_train(_ptr(src), sx, _ptr(cw), _ptr(cb), _ptr(x), None if xm is None else _ptr(xm),
+                                      G, B, L, E, K, int(src.dtype == torch.bfloat16))
+        xm, Wm = x.to(mm_dtype) if xm is None else xm, Wx.to(mm_dtype)  # (the conv wrote x in bf16 as well)
         dbc = torch.bmm(xm.view(G, B * L, E), Wm).view(G, B, L, P)
         dtype = dbc.dtype if dbc.dtype == xz.dtype and dbc.dtype in _IO_DTYPES else torch.float32
         dbc, xzs = _io(dbc, dtype), _io(xz, dtype)
@@ -313,7 +317,7 @@ class KernelMambaInner(torch.autograd.Function):
         gcw, gcb = torch.empty_like(cw), torch.empty_like(cb)
         cpart = torch.empty(G * B, E, K + 1)
         lib.mamba_conv_silu_bwd(_ptr(src), ctx.sx, _ptr(cw), _ptr(cb), _ptr(gx), _ptr(gxz), 2 * E, _ptr(gcw),
-                                _ptr(gcb), _ptr(cpart), G, B, L, E, K, 0)
+                                _ptr(gcb), _ptr(cpart), G, B, L, E, K, 0, int(src.dtype == torch.bfloat16))
         return gxz, None, gcw, gcb, gWx, None, gW, gdtb.reshape(ctx.dtb_shape), gA, gD, None
 
 

@@ -15,7 +15,7 @@
  * and reduced afterwards so no two threads write one place.
  *
  * mamba_conv_silu_fwd_train / mamba_conv_silu_bwd are the training (autograd) depthwise causal conv +
- * SiLU of the Mamba layer, float32: x read in place from the in_proj output, the pre-activation
+ * SiLU of the Mamba layer: x read in place from the in_proj output (float32 or bfloat16), the pre-activation
  * recomputed in the backward, the weight and bias gradients reduced over samples in a fixed order.
  * mamba_scan_train_fwd / mamba_scan_train_bwd are the training twin of mamba_scan_fused (dt_proj +
  * softplus, scan, D skip, SiLU(z) gate) with its analytic backward (at the end of this file).
@@ -448,68 +448,83 @@ conv_taps(const float *restrict w, const float *restrict bias, long K, long ne, 
 }
 
 /* xr[k] = row t - (K-1) + k of x (rows sx apart), or the zero row before the sequence starts. */
-static inline __attribute__((always_inline)) void
-conv_rows(const float *x, long sx, long t, long K, const float *zero, const float **xr) {
-    for (long k = 0; k < K; k++) {
-        long src = t - (K - 1) + k;
-        xr[k] = src >= 0 ? x + src * sx : zero;
+#define CONV_ROWS(x, sx, t, K, zero, xr)                                                                      \
+    for (long k = 0; k < (K); k++) {                                                                          \
+        long src_ = (t) - ((K) - 1) + k;                                                                      \
+        (xr)[k] = src_ >= 0 ? (x) + src_ * (sx) : (zero);                                                     \
     }
-}
 
-/* One (sample, channel block); x, y at the block's first channel of the sample's row 0. Called with
- * compile-time NE = EB and K = 4 where they apply, so that the tap loops unroll and each channel's
+/* One (sample, channel block); x, y at the block's first channel of the sample's row 0; x of type T
+ * (float32, or bfloat16: the bf16 in_proj output read as it is). y float32 and, where y16 is not NULL,
+ * also rounded to bfloat16 (the x_proj matmul's input under bf16 autocast, without a cast pass). Called
+ * with compile-time NE = EB and K = 4 where they apply, so that the tap loops unroll and each channel's
  * values stay in registers (one pass over the channels per time step). */
-static inline __attribute__((always_inline)) void
-conv_fwd_block(const float *x, long sx, const float *w, const float *bias, float *restrict y, long L, long E,
-               long NE, long K) {
-    float wT[KMAX * EB], bv[EB], zero[EB] = {0};
-    const float *xr[KMAX];
-    conv_taps(w, bias, K, NE, wT, bv);
-    for (long t = 0; t < L; t++) {
-        conv_rows(x, sx, t, K, zero, xr);
-        float *restrict yt = y + t * E;
-#pragma omp simd
-        for (long e = 0; e < NE; e++) {
-            float p = bv[e];
-            for (long k = 0; k < K; k++) p += wT[k * EB + e] * xr[k][e];
-            yt[e] = silu(p);
-        }
-    }
+#define DEFINE_CONV_FWD(NAME, T, LD)                                                                          \
+static inline __attribute__((always_inline)) void                                                               \
+NAME(const T *x, long sx, const float *w, const float *bias, float *restrict y, bf16 *restrict y16, long L,    \
+     long E, long NE, long K) {                                                                               \
+    float wT[KMAX * EB], bv[EB];                                                                              \
+    T zero[EB] = {0};                                                                                         \
+    const T *xr[KMAX];                                                                                        \
+    conv_taps(w, bias, K, NE, wT, bv);                                                                        \
+    for (long t = 0; t < L; t++) {                                                                            \
+        CONV_ROWS(x, sx, t, K, zero, xr);                                                                     \
+        float *restrict yt = y + t * E;                                                                       \
+        _Pragma("omp simd")                                                                                   \
+        for (long e = 0; e < NE; e++) {                                                                       \
+            float p = bv[e];                                                                                  \
+            for (long k = 0; k < K; k++) p += wT[k * EB + e] * LD(xr[k][e]);                                  \
+            yt[e] = silu(p);                                                                                  \
+        }                                                                                                     \
+        if (y16) {                                                                                            \
+            bf16 *restrict ht = y16 + t * E;                                                                  \
+            for (long e = 0; e < NE; e++) ht[e] = f2bf(yt[e]);                                                \
+        }                                                                                                     \
+    }                                                                                                         \
 }
 
-static inline __attribute__((always_inline)) void
-conv_bwd_block(const float *x, long sx, const float *w, const float *bias, const float *restrict gy,
-               float *restrict gx, long sgx, float *restrict part, long L, long E, long NE, long K) {
-    float wT[KMAX * EB], bv[EB], zero[EB] = {0}, gb[EB] = {0}, gw[KMAX * EB]; /* gw [k][e] */
-    float ring[KMAX * EB];  /* gp_t in row t % K; rows of t >= L are never written: gp_{>=L} = 0 */
-    const float *xr[KMAX], *gq[KMAX];
-    conv_taps(w, bias, K, NE, wT, bv);
-    for (long i = 0; i < K * EB; i++) ring[i] = gw[i] = 0.0f;
-    for (long t = L - 1; t >= 0; t--) {
-        conv_rows(x, sx, t, K, zero, xr);
-        float *gp = ring + (t % K) * EB;
-        for (long k = 0; k < K - 1; k++) gq[k] = ring + ((t + K - 1 - k) % K) * EB;  /* gp_{t+(K-1)-k} */
-        const float *restrict gyt = gy + t * E;
-        float *restrict gxt = gx + t * sgx;
-#pragma omp simd  /* gp and the gq rows are different rows of the ring */
-        for (long e = 0; e < NE; e++) {
-            float p = bv[e];
-            for (long k = 0; k < K; k++) p += wT[k * EB + e] * xr[k][e];
-            float sg = 1.0f / (1.0f + exp_fast(-p));
-            float g = gyt[e] * sg * (1.0f + p * (1.0f - sg));     /* gp = gy SiLU'(p) */
-            gp[e] = g;
-            gb[e] += g;
-            for (long k = 0; k < K; k++) gw[k * EB + e] += g * xr[k][e];
-            float s = wT[(K - 1) * EB + e] * g;
-            for (long k = 0; k < K - 1; k++) s += wT[k * EB + e] * gq[k][e];
-            gxt[e] = s;
-        }
-    }
-    for (long e = 0; e < NE; e++) {
-        for (long k = 0; k < K; k++) part[e * (K + 1) + k] = gw[k * EB + e];
-        part[e * (K + 1) + K] = gb[e];
-    }
+#define DEFINE_CONV_BWD(NAME, T, LD)                                                                          \
+static inline __attribute__((always_inline)) void                                                               \
+NAME(const T *x, long sx, const float *w, const float *bias, const float *restrict gy,                        \
+     float *restrict gx, long sgx, float *restrict part, long L, long E, long NE, long K) {                   \
+    float wT[KMAX * EB], bv[EB], gb[EB] = {0}, gw[KMAX * EB]; /* gw [k][e] */                                \
+    T zero[EB] = {0};                                                                                         \
+    float ring[KMAX * EB];  /* gp_t in row t % K; rows of t >= L are never written: gp_{>=L} = 0 */           \
+    const T *xr[KMAX];                                                                                        \
+    const float *gq[KMAX];                                                                                    \
+    conv_taps(w, bias, K, NE, wT, bv);                                                                        \
+    for (long i = 0; i < K * EB; i++) ring[i] = gw[i] = 0.0f;                                                 \
+    for (long t = L - 1; t >= 0; t--) {                                                                       \
+        CONV_ROWS(x, sx, t, K, zero, xr);                                                                     \
+        float *gp = ring + (t % K) * EB;                                                                      \
+        for (long k = 0; k < K - 1; k++) gq[k] = ring + ((t + K - 1 - k) % K) * EB;  /* gp_{t+(K-1)-k} */     \
+        const float *restrict gyt = gy + t * E;                                                               \
+        float *restrict gxt = gx + t * sgx;                                                                   \
+        _Pragma("omp simd")  /* gp and the gq rows are different rows of the ring */                          \
+        for (long e = 0; e < NE; e++) {                                                                       \
+            float p = bv[e];                                                                                  \
+            float xv[KMAX];                                                                                   \
+            for (long k = 0; k < K; k++) { xv[k] = LD(xr[k][e]); p += wT[k * EB + e] * xv[k]; }               \
+            float sg = 1.0f / (1.0f + exp_fast(-p));                                                          \
+            float g = gyt[e] * sg * (1.0f + p * (1.0f - sg));     /* gp = gy SiLU'(p) */                      \
+            gp[e] = g;                                                                                        \
+            gb[e] += g;                                                                                       \
+            for (long k = 0; k < K; k++) gw[k * EB + e] += g * xv[k];                                         \
+            float s = wT[(K - 1) * EB + e] * g;                                                               \
+            for (long k = 0; k < K - 1; k++) s += wT[k * EB + e] * gq[k][e];                                  \
+            gxt[e] = s;                                                                                       \
+        }                                                                                                     \
+    }                                                                                                         \
+    for (long e = 0; e < NE; e++) {                                                                           \
+        for (long k = 0; k < K; k++) part[e * (K + 1) + k] = gw[k * EB + e];                                  \
+        part[e * (K + 1) + K] = gb[e];                                                                        \
+    }                                                                                                         \
 }
+
+DEFINE_CONV_FWD(conv_fwd_f32, float, LD_F32)
+DEFINE_CONV_FWD(conv_fwd_bf16, bf16, LD_BF16)
+DEFINE_CONV_BWD(conv_bwd_f32, float, LD_F32)
+DEFINE_CONV_BWD(conv_bwd_bf16, bf16, LD_BF16)
 
 /* BLOCK(args..., NE, K) with compile-time NE and K where the shape allows. */
 #define CONV_DISPATCH(BLOCK, ne, K, ...)                                                                      \
@@ -519,13 +534,19 @@ conv_bwd_block(const float *x, long sx, const float *w, const float *bias, const
         else BLOCK(__VA_ARGS__, ne, K);                                                                       \
     } while (0)
 
-void mamba_conv_silu_fwd_train(const float *x, long sx, const float *w, const float *bias, float *y,
-                               long G, long B, long L, long E, long K) {
+/* x (G*B, L rows sx apart), float32 or bfloat16 (x_bf16) -> y (G*B, L, E) float32 and, if y16 is not
+ * NULL, the same values rounded to bfloat16 (round to nearest even, as torch's cast). */
+void mamba_conv_silu_fwd_train(const void *x, long sx, const float *w, const float *bias, float *y, void *y16,
+                               long G, long B, long L, long E, long K, long x_bf16) {
     long nblk = num_blocks(E);
 #pragma omp parallel for schedule(dynamic, 2)
     for (long item = 0; item < G * B * nblk; item++) {
         long s = item / nblk, e0 = (item % nblk) * EB, ne = E - e0 < EB ? E - e0 : EB, c = (s / B) * E + e0;
-        CONV_DISPATCH(conv_fwd_block, ne, K, x + s * L * sx + e0, sx, w + c * K, bias + c, y + s * L * E + e0, L, E);
+        bf16 *h = y16 ? (bf16 *)y16 + s * L * E + e0 : NULL;
+        if (x_bf16) CONV_DISPATCH(conv_fwd_bf16, ne, K, (const bf16 *)x + s * L * sx + e0, sx, w + c * K, bias + c,
+                                  y + s * L * E + e0, h, L, E);
+        else CONV_DISPATCH(conv_fwd_f32, ne, K, (const float *)x + s * L * sx + e0, sx, w + c * K, bias + c,
+                           y + s * L * E + e0, h, L, E);
     }
 }
 
@@ -533,9 +554,9 @@ void mamba_conv_silu_fwd_train(const float *x, long sx, const float *w, const fl
  * its columns E.. set to 0 if zero_rest: with sgx = 2E it is the whole gradient of the in_proj output xz
  * (z's part comes separately), so autograd needs no zero-filled slice_backward for x; without zero_rest
  * they are left alone (mamba_scan_train_bwd wrote z's part there: one buffer, no sum of halves). */
-void mamba_conv_silu_bwd(const float *x, long sx, const float *w, const float *bias, const float *gy, float *gx,
+void mamba_conv_silu_bwd(const void *x, long sx, const float *w, const float *bias, const float *gy, float *gx,
                          long sgx, float *gw, float *gbias, float *part, long G, long B, long L, long E, long K,
-                         long zero_rest) {
+                         long zero_rest, long x_bf16) {
     long nblk = num_blocks(E);
 #pragma omp parallel
     {
@@ -546,8 +567,11 @@ void mamba_conv_silu_bwd(const float *x, long sx, const float *w, const float *b
 #pragma omp for schedule(dynamic, 2)
         for (long item = 0; item < G * B * nblk; item++) {
             long s = item / nblk, e0 = (item % nblk) * EB, ne = E - e0 < EB ? E - e0 : EB, c = (s / B) * E + e0;
-            CONV_DISPATCH(conv_bwd_block, ne, K, x + s * L * sx + e0, sx, w + c * K, bias + c, gy + s * L * E + e0,
-                          gx + s * L * sgx + e0, sgx, part + (s * E + e0) * (K + 1), L, E);
+            if (x_bf16) CONV_DISPATCH(conv_bwd_bf16, ne, K, (const bf16 *)x + s * L * sx + e0, sx, w + c * K, bias + c,
+                                      gy + s * L * E + e0, gx + s * L * sgx + e0, sgx, part + (s * E + e0) * (K + 1),
+                                      L, E);
+            else CONV_DISPATCH(conv_bwd_f32, ne, K, (const float *)x + s * L * sx + e0, sx, w + c * K, bias + c,
+                               gy + s * L * E + e0, gx + s * L * sgx + e0, sgx, part + (s * E + e0) * (K + 1), L, E);
         }
 #pragma omp for schedule(static)  /* after the items' barrier: every part written */
         for (long c = 0; c < G * E; c++) {  /* channel c = g * E + e: its group's samples, b = 0..B-1 */

@@ -26,13 +26,18 @@ def _pieces(G, monkeypatch, bf16: bool = False, d_model: int = 40, d_state: int 
 
 @pytest.mark.parametrize("bf16", [False, True])
 @pytest.mark.parametrize("G, d_model, d_state", [(1, 40, 16), (2, 40, 16), (2, 24, 5)])
-def test_one_node_is_bit_identical_to_the_kernels_through_autograd(G, d_model, d_state, bf16, monkeypatch):
-    y, grads, used = _inner(G, monkeypatch, True, bf16, d_model, d_state)
-    y_p, grads_p, used_p = _pieces(G, monkeypatch, bf16, d_model, d_state)
-    assert used and used_p
-    assert torch.equal(y, y_p)
-    for name, g in grads_p.items():
-        assert torch.equal(grads[name], g), name
+def test_one_node_is_the_kernels_through_autograd(G, d_model, d_state, bf16, monkeypatch):
+    """Bit for bit in float32; with bf16 autocast to float rounding (the conv reads the bf16 xz itself
+    instead of a float32 copy, so its sums may round differently)."""
+    inner = _inner(G, monkeypatch, True, bf16, d_model, d_state)
+    pieces = _pieces(G, monkeypatch, bf16, d_model, d_state)
+    assert inner[2] and pieces[2]
+    if bf16:
+        assert_same_training(inner, pieces)
+        return
+    assert torch.equal(inner[0], pieces[0])
+    for name, g in pieces[1].items():
+        assert torch.equal(inner[1][name], g), name
 
 
 @pytest.mark.parametrize("G", [1, 2])
