@@ -77,8 +77,9 @@ def agrol_config(**overrides) -> ModelConfig:
 
 @contextlib.contextmanager
 def fused_kernels(model: nn.Module, enabled: bool) -> Iterator[None]:
-    """Temporarily allow (True) or forbid (False) the fused kernels (the no-grad forward and the training
-    scan) in every Mamba layer of model."""
+    """Temporarily allow (True) or forbid (False) the fused kernels (the no-grad forward; in training the
+    one-node mixer and the modules' pre-norm) in every Mamba layer of model: off, training runs the
+    torch reference ops (the conv + SiLU kernel aside)."""
     layers = [m for m in model.modules() if isinstance(m, MambaLayer)]
     prev = [m.fused for m in layers]
     for m in layers:
@@ -289,6 +290,12 @@ class MambaModule(nn.Module):
         e = self.emb_fc(F.silu(emb).unsqueeze(0).expand(self.G, *emb.shape))  # (G, B, 1, d)
         if _fused_mode(h, self.mixer) == "cpu":
             return self._forward_fused_cpu(h, r, e)
+        if self._pre_kernel(h, r):
+            # (h + r) + e_g, the RMSNorms, direction 1 flipped and the new residual stream in one kernel pass
+            x, r_new = scan_cpu.module_pre_train(h, r, e[:, :, 0], self.norm.weight, self.norm.eps,
+                                                 _cpu_autocast_dtype())    # (G, B, L, d), (B, L, d)
+            y = self.mixer(x)
+            return (y[0] + y[1].flip(1) if self.G == 2 else y[0]), r_new
         hg = h.unsqueeze(0) + e                                               # (G, B, L, d)
         rg = hg if r is None else r.unsqueeze(0) + hg
         x = self.norm(rg)
@@ -300,6 +307,13 @@ class MambaModule(nn.Module):
             (y0, y1), (r0, r1) = y.unbind(0), rg.unbind(0)
             return y0 + y1.flip(1), r0 + r1
         return y.squeeze(0), rg.squeeze(0)
+
+    def _pre_kernel(self, h: Tensor, r: Tensor | None) -> bool:
+        """The training forward takes scan_cpu.module_pre_train (the torch ops below it are its reference):
+        CPU, a kernel scan path, the mixer's fused kernels on."""
+        m = self.mixer
+        return (m.fused and m.scan_path in ("auto", "fast", "kernel") and self.G <= 2
+                and scan_cpu.module_pre_usable(h, r, self.norm.weight))
 
     def _forward_fused_cpu(self, h: Tensor, r: Tensor | None, e: Tensor) -> tuple[Tensor, Tensor]:
         """forward() without autograd through the compiled kernels: fewer passes, no flips.

@@ -99,14 +99,15 @@ def load() -> ctypes.CDLL | None:
         lib.scan_backward.argtypes = [p] * 13 + [n] * 4
         lib.mamba_conv_silu.argtypes = [p, n, p, p, p] + [n] * 7
         lib.mamba_scan_fused.argtypes = [p, p, n, n, p, p, p, p, p, n, p] + [n] * 10
-        lib.mamba_module_pre.argtypes = [p, n, n, n, p, n, n, n, p, p, ctypes.c_float, p, p] + [n] * 6
+        lib.mamba_module_pre.argtypes = [p, n, n, n, p, n, n, n, p, p, ctypes.c_float, p, p] + [n] * 6 + [p, p, n]
+        lib.mamba_module_pre_bwd.argtypes = [p, p, p, p, p, n, p, p, p, p, p] + [n] * 5
         lib.mamba_conv_silu_fwd_train.argtypes = [p, n, p, p, p, p] + [n] * 6
         lib.mamba_conv_silu_bwd.argtypes = [p, n] + [p] * 4 + [n] + [p] * 3 + [n] * 7
         lib.mamba_scan_train_fwd.argtypes = [p, p, n, n, p, p, p, p, p, n, p] + [n] * 6
         lib.mamba_scan_train_bwd.argtypes = [p, p, n, n, p, p, p, p, p, n, p, p, p, n] + [p] * 8 + [n] * 6
         for fn in (lib.scan_forward, lib.scan_backward, lib.mamba_conv_silu, lib.mamba_scan_fused,
                    lib.mamba_module_pre, lib.mamba_conv_silu_fwd_train, lib.mamba_conv_silu_bwd,
-                   lib.mamba_scan_train_fwd, lib.mamba_scan_train_bwd):
+                   lib.mamba_scan_train_fwd, lib.mamba_scan_train_bwd, lib.mamba_module_pre_bwd):
             fn.restype = None
         _lib = lib
         return lib
@@ -456,8 +457,62 @@ def module_pre(h: Tensor, r: Tensor | None, e: Tensor, weight: Tensor, eps: floa
     e, w = _io(e, torch.float32), _io(weight, torch.float32)
     load().mamba_module_pre(_ptr(h), *h.stride(), None if r is None else _ptr(r), *rs, _ptr(e), _ptr(w), float(eps),
                             _ptr(x), _ptr(r_out), G, B, L, d, int(x.dtype == torch.bfloat16),
-                            int(h.dtype == torch.bfloat16))
+                            int(h.dtype == torch.bfloat16), None, None, G)
     return x, r_out
+
+
+class KernelModulePre(torch.autograd.Function):
+    """module_pre with autograd, for training: (x, r_out) as module_pre's, except that groups g >= 1 of x
+    come out time-reversed (the training mixer scans every group forwards, so direction 1 needs its input
+    flipped; writing the rows reversed costs nothing). Saves s = h + r (B, L, d) and the rsqrt factors.
+
+    Why: the torch path (two broadcast adds, RMSNorm as pow / mean / rsqrt / two muls, a flip and a stack
+    of the groups, the sum of the residual streams, each with its backward) makes about twenty passes over
+    (G, B, L, d) tensors and a bf16 cast for in_proj; here one pass forwards and one backwards.
+    """
+
+    @staticmethod
+    def forward(ctx, h: Tensor, r: Tensor | None, e: Tensor, weight: Tensor, eps: float, out_dtype: torch.dtype):
+        B, L, d = h.shape
+        G = weight.shape[0]
+        hk = h if h.dtype in _IO_DTYPES else h.float()
+        rk = r if r is None or r.dtype == torch.float32 else r.float()
+        rs = rk.stride() if rk is not None else (0, 0, 1)
+        x = torch.empty(G, B, L, d, dtype=out_dtype if out_dtype in _IO_DTYPES else torch.float32)
+        r_out, s, rstd = torch.empty(B, L, d), torch.empty(B, L, d), torch.empty(G, B, L)
+        e32, w32 = _io(e, torch.float32), _io(weight, torch.float32)
+        load().mamba_module_pre(_ptr(hk), *hk.stride(), None if rk is None else _ptr(rk), *rs, _ptr(e32), _ptr(w32),
+                                float(eps), _ptr(x), _ptr(r_out), G, B, L, d, int(x.dtype == torch.bfloat16),
+                                int(hk.dtype == torch.bfloat16), _ptr(s), _ptr(rstd), 1)
+        ctx.save_for_backward(s, e32, w32, rstd)
+        ctx.has_r = r is not None
+        return x, r_out
+
+    @staticmethod
+    def backward(ctx, gx: Tensor, g_rout: Tensor):
+        s, e, w, rstd = ctx.saved_tensors
+        G, B, d = e.shape
+        L = s.shape[1]
+        gx = gx if gx.dtype in _IO_DTYPES else gx.float()
+        gx = gx if gx.is_contiguous() else gx.contiguous()
+        g_rout = None if g_rout is None else _io(g_rout, torch.float32)
+        gs, ge, gw, wpart = torch.empty(B, L, d), torch.empty(G, B, d), torch.empty(G, d), torch.empty(G, B, d)
+        load().mamba_module_pre_bwd(_ptr(s), _ptr(e), _ptr(w), _ptr(rstd), _ptr(gx), int(gx.dtype == torch.bfloat16),
+                                    None if g_rout is None else _ptr(g_rout), _ptr(gs), _ptr(ge), _ptr(gw),
+                                    _ptr(wpart), G, B, L, d, 1)
+        return gs, gs if ctx.has_r else None, ge, gw, None, None
+
+
+def module_pre_train(h: Tensor, r: Tensor | None, e: Tensor, weight: Tensor, eps: float,
+                     out_dtype: torch.dtype = torch.float32) -> tuple[Tensor, Tensor]:
+    """KernelModulePre: module_pre with autograd, groups g >= 1 of x time-reversed. Check module_pre_usable."""
+    return KernelModulePre.apply(h, r, e, weight, eps, out_dtype)
+
+
+def module_pre_usable(h: Tensor, r: Tensor | None, weight: Tensor) -> bool:
+    """module_pre_train can run: CPU float32 / bfloat16 h, float32 r and weight, kernel built."""
+    return (h.device.type == "cpu" and h.dtype in _IO_DTYPES and (r is None or r.dtype == torch.float32)
+            and weight.dtype == torch.float32 and available())
 
 
 def fused_usable(x: Tensor, N: int) -> bool:

@@ -679,7 +679,10 @@ void mamba_scan_fused(const void *x, const void *dbc, long sbc, long R, const fl
  * fast cases are token-major (hc = rc = 1) and channel-major (ht = rt = 1, the spatial modules'
  * transposed views), which is read in tiles of TOK tokens.
  * h is float32, or bfloat16 when h_bf16; e: (G, B, d) and w: (G, d) float32; x: (G, B, L, d)
- * contiguous, float32 or bfloat16 when x_bf16; r_out: (B, L, d) contiguous float32. */
+ * contiguous, float32 or bfloat16 when x_bf16; r_out: (B, L, d) contiguous float32.
+ * For training (mamba_module_pre_bwd): groups g >= flip_from are written time-reversed (row L-1-t:
+ * the training mixer scans every group forwards), and where not NULL s_out (B, L, d) gets s and rstd
+ * (G, B, L) the rsqrt factors, which is all the backward needs. */
 #define TOK 16  /* tokens per tile of the channel-major path */
 
 static inline __attribute__((always_inline)) float ld_h(const void *h, long i, long bf) {
@@ -688,7 +691,7 @@ static inline __attribute__((always_inline)) float ld_h(const void *h, long i, l
 
 void mamba_module_pre(const void *h, long hb, long ht, long hc, const float *r, long rb, long rt, long rc,
                       const float *e, const float *w, float eps, void *x, float *r_out, long G, long B, long L,
-                      long d, long x_bf16, long h_bf16) {
+                      long d, long x_bf16, long h_bf16, float *s_out, float *rstd, long flip_from) {
     int channel_major = hc != 1 || (r && rc != 1);  /* else both token-major */
     long per_b = channel_major ? (L + TOK - 1) / TOK : L;
 #pragma omp parallel
@@ -706,6 +709,7 @@ void mamba_module_pre(const void *h, long hb, long ht, long hc, const float *r, 
                 if (h_bf16) for (long c = 0; c < d; c++) s[c] = bf2f(((const bf16 *)h)[hp + c]);
                 else for (long c = 0; c < d; c++) s[c] = ((const float *)h)[hp + c];
                 if (rp) for (long c = 0; c < d; c++) s[c] += rp[c];
+                if (s_out) memcpy(s_out + (b * L + t) * d, s, sizeof(float) * d);
                 for (long c = 0; c < d; c++) ro[c] = 0.0f;
                 for (long g = 0; g < G; g++) {
                     const float *eg = e + (g * B + b) * d, *wg = w + g * d;
@@ -716,7 +720,9 @@ void mamba_module_pre(const void *h, long hb, long ht, long hc, const float *r, 
                         ro[c] += v;
                     }
                     float k = 1.0f / sqrtf(ss / (float)d + eps);
-                    long o = ((g * B + b) * L + t) * d;
+                    long row = g >= flip_from ? L - 1 - t : t;
+                    if (rstd) rstd[(g * B + b) * L + row] = k;
+                    long o = ((g * B + b) * L + row) * d;
                     if (x_bf16) {
                         bf16 *xo = (bf16 *)x + o;
                         for (long c = 0; c < d; c++) xo[c] = f2bf((s[c] + eg[c]) * k * wg[c]);
@@ -734,6 +740,9 @@ void mamba_module_pre(const void *h, long hb, long ht, long hc, const float *r, 
                     for (long tt = 0; tt < nt; tt++) s[c * TOK + tt] = ld_h(h, hp + tt * ht, h_bf16) + (rp ? rp[tt * rt] : 0.0f);
                     for (long tt = nt; tt < TOK; tt++) s[c * TOK + tt] = 0.0f;
                 }
+                if (s_out)
+                    for (long tt = 0; tt < nt; tt++)
+                        for (long c = 0; c < d; c++) s_out[(b * L + t0 + tt) * d + c] = s[c * TOK + tt];
                 for (long i = 0; i < d * TOK; i++) acc[i] = 0.0f;
                 for (long g = 0; g < G; g++) {
                     const float *eg = e + (g * B + b) * d, *wg = w + g * d;
@@ -747,7 +756,9 @@ void mamba_module_pre(const void *h, long hb, long ht, long hc, const float *r, 
                         }
                     for (long tt = 0; tt < TOK; tt++) k[tt] = 1.0f / sqrtf(ss[tt] / (float)d + eps);
                     for (long tt = 0; tt < nt; tt++) {
-                        long o = ((g * B + b) * L + t0 + tt) * d;
+                        long row = g >= flip_from ? L - 1 - (t0 + tt) : t0 + tt;
+                        if (rstd) rstd[(g * B + b) * L + row] = k[tt];
+                        long o = ((g * B + b) * L + row) * d;
                         if (x_bf16) {
                             bf16 *xo = (bf16 *)x + o;
                             for (long c = 0; c < d; c++) xo[c] = f2bf((s[c * TOK + tt] + eg[c]) * k[tt] * wg[c]);
@@ -764,6 +775,62 @@ void mamba_module_pre(const void *h, long hb, long ht, long hc, const float *r, 
             }
         }
         free(buf);
+    }
+}
+
+/* The backward of mamba_module_pre (training: s_out and rstd saved): with xh_g = (s + e_g) rstd_g and
+ * q_g = gx_g w_g, the RMSNorm's input gradient is rstd_g (q_g - xh_g mean_c(q_g xh_g)), and every rg_g
+ * also feeds r_out, so grg_g = that + g_rout. Then gs = sum_g grg_g (the gradient of h and of r alike),
+ * ge_g = sum_t grg_g (e: (G, B, d)), gw_g = sum_{b,t} gx_g xh_g, reduced over b in a fixed order from
+ * per-sample parts wpart (G, B, d). gx: (G, B, L, d) as x was written (groups >= flip_from time-reversed),
+ * float32 or bfloat16 (gx_bf16); g_rout may be NULL (r_out unused). Everything else float32. */
+void mamba_module_pre_bwd(const float *s, const float *e, const float *w, const float *rstd, const void *gx,
+                          long gx_bf16, const float *g_rout, float *gs, float *ge, float *gw, float *wpart,
+                          long G, long B, long L, long d, long flip_from) {
+#pragma omp parallel
+    {
+        float *q = (float *)malloc(sizeof(float) * d * 2);
+        float *xh = q + d;
+#pragma omp for schedule(dynamic, 1)
+        for (long b = 0; b < B; b++) {
+            for (long g = 0; g < G; g++) {
+                float *eg = ge + (g * B + b) * d, *wp = wpart + (g * B + b) * d;
+                for (long c = 0; c < d; c++) eg[c] = wp[c] = 0.0f;
+            }
+            for (long t = 0; t < L; t++) {
+                const float *st = s + (b * L + t) * d, *gr = g_rout ? g_rout + (b * L + t) * d : NULL;
+                float *gst = gs + (b * L + t) * d;
+                for (long c = 0; c < d; c++) gst[c] = 0.0f;
+                for (long g = 0; g < G; g++) {
+                    long row = g >= flip_from ? L - 1 - t : t;
+                    long o = ((g * B + b) * L + row) * d;
+                    const float *eg = e + (g * B + b) * d, *wg = w + g * d;
+                    float k = rstd[(g * B + b) * L + row], dot = 0.0f;
+                    float *geg = ge + (g * B + b) * d, *wp = wpart + (g * B + b) * d;
+                    for (long c = 0; c < d; c++) {
+                        float gv = gx_bf16 ? bf2f(((const bf16 *)gx)[o + c]) : ((const float *)gx)[o + c];
+                        xh[c] = (st[c] + eg[c]) * k;
+                        q[c] = gv * wg[c];
+                        dot += q[c] * xh[c];
+                        wp[c] += gv * xh[c];
+                    }
+                    dot /= (float)d;
+                    for (long c = 0; c < d; c++) {
+                        float v = k * (q[c] - xh[c] * dot) + (gr ? gr[c] : 0.0f);
+                        gst[c] += v;
+                        geg[c] += v;
+                    }
+                }
+            }
+        }
+        free(q);
+#pragma omp for schedule(static)  /* after the items' barrier: every part written */
+        for (long i = 0; i < G * d; i++) {
+            long g = i / d, c = i % d;
+            float sum = 0.0f;
+            for (long b = 0; b < B; b++) sum += wpart[(g * B + b) * d + c];
+            gw[i] = sum;
+        }
     }
 }
 
