@@ -90,3 +90,16 @@ def test_kernel_ab_builds_a_revision_beside_the_current_kernel(tmp_path: Path, m
     rows = kernel_ab.compare(kernel_ab.build_at("HEAD", tmp_path), repeats=1)
     assert [r["dtype"] for r in rows] == ["float32", "bfloat16"]
     assert all(r["old_ms"] > 0 and r["new_ms"] > 0 and r["max_abs_diff"] == 0 for r in rows)
+
+
+@pytest.mark.slow
+def test_train_ab_times_a_revision_and_the_working_tree(tmp_path: Path) -> None:
+    """model.bench.train_ab at HEAD: the unpacked revision and the working tree each time a tiny step;
+    the same code trains to the same bits."""
+    from model.bench import train_ab
+
+    old = train_ab.unpack("HEAD", tmp_path)
+    assert (old / "model" / "nn" / "network.py").is_file()
+    a, b = train_ab.time_tree(old, "mmd_tiny", 1), train_ab.time_tree(ROOT, "mmd_tiny", 1)
+    assert a["mmd_tiny"]["s"] > 0 and b["mmd_tiny"]["s"] > 0
+    assert a["mmd_tiny"]["hash"] == b["mmd_tiny"]["hash"]
