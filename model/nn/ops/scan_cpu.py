@@ -447,6 +447,14 @@ def module_pre(h: Tensor, r: Tensor | None, e: Tensor, weight: Tensor, eps: floa
     x is (G, B, L, d) in out_dtype (float32 or bfloat16), r_out (B, L, d) float32. Any strides work;
     token-major (channel stride 1) and channel-major (the spatial modules' transposed views) are fast.
     """
+    x, r_out, _ = _module_pre(h, r, e, weight, eps, out_dtype, train=False)
+    return x, r_out
+
+
+def _module_pre(h: Tensor, r: Tensor | None, e: Tensor, weight: Tensor, eps: float, out_dtype: torch.dtype,
+                train: bool) -> tuple[Tensor, Tensor, tuple]:
+    """One mamba_module_pre call: (x, r_out, saved); with ``train`` groups >= 1 of x are time-reversed and
+    saved = (s, e, w, rstd) for mamba_module_pre_bwd, else saved = ()."""
     B, L, d = h.shape
     G = weight.shape[0]
     h = h if h.dtype in _IO_DTYPES else h.float()
@@ -454,11 +462,13 @@ def module_pre(h: Tensor, r: Tensor | None, e: Tensor, weight: Tensor, eps: floa
     rs = r.stride() if r is not None else (0, 0, 1)
     x = torch.empty(G, B, L, d, dtype=out_dtype if out_dtype in _IO_DTYPES else torch.float32)
     r_out = torch.empty(B, L, d)
+    s, rstd = (torch.empty(B, L, d), torch.empty(G, B, L)) if train else (None, None)
     e, w = _io(e, torch.float32), _io(weight, torch.float32)
     load().mamba_module_pre(_ptr(h), *h.stride(), None if r is None else _ptr(r), *rs, _ptr(e), _ptr(w), float(eps),
                             _ptr(x), _ptr(r_out), G, B, L, d, int(x.dtype == torch.bfloat16),
-                            int(h.dtype == torch.bfloat16), None, None, G)
-    return x, r_out
+                            int(h.dtype == torch.bfloat16), None if s is None else _ptr(s),
+                            None if rstd is None else _ptr(rstd), 1 if train else G)
+    return x, r_out, (s, e, w, rstd) if train else ()
 
 
 class KernelModulePre(torch.autograd.Function):
@@ -473,18 +483,8 @@ class KernelModulePre(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, h: Tensor, r: Tensor | None, e: Tensor, weight: Tensor, eps: float, out_dtype: torch.dtype):
-        B, L, d = h.shape
-        G = weight.shape[0]
-        hk = h if h.dtype in _IO_DTYPES else h.float()
-        rk = r if r is None or r.dtype == torch.float32 else r.float()
-        rs = rk.stride() if rk is not None else (0, 0, 1)
-        x = torch.empty(G, B, L, d, dtype=out_dtype if out_dtype in _IO_DTYPES else torch.float32)
-        r_out, s, rstd = torch.empty(B, L, d), torch.empty(B, L, d), torch.empty(G, B, L)
-        e32, w32 = _io(e, torch.float32), _io(weight, torch.float32)
-        load().mamba_module_pre(_ptr(hk), *hk.stride(), None if rk is None else _ptr(rk), *rs, _ptr(e32), _ptr(w32),
-                                float(eps), _ptr(x), _ptr(r_out), G, B, L, d, int(x.dtype == torch.bfloat16),
-                                int(hk.dtype == torch.bfloat16), _ptr(s), _ptr(rstd), 1)
-        ctx.save_for_backward(s, e32, w32, rstd)
+        x, r_out, saved = _module_pre(h, r, e, weight, eps, out_dtype, train=True)
+        ctx.save_for_backward(*saved)
         ctx.has_r = r is not None
         return x, r_out
 
