@@ -295,7 +295,10 @@ class MambaModule(nn.Module):
             x, r_new = scan_cpu.module_pre_train(h, r, e[:, :, 0], self.norm.weight, self.norm.eps,
                                                  _cpu_autocast_dtype())    # (G, B, L, d), (B, L, d)
             y = self.mixer(x)
-            return (y[0] + y[1].flip(1) if self.G == 2 else y[0]), r_new
+            if self.G == 2:  # unbind, not indexing: its backward stacks the grads instead of zero-filling
+                y0, y1 = y.unbind(0)
+                return y0 + y1.flip(1), r_new
+            return y.squeeze(0), r_new
         hg = h.unsqueeze(0) + e                                               # (G, B, L, d)
         rg = hg if r is None else r.unsqueeze(0) + hg
         x = self.norm(rg)
