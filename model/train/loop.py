@@ -304,8 +304,11 @@ def main(argv: list[str] | None = None) -> int:
     (out / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "args": vars(args)}, indent=2))
 
     torch.manual_seed(args.seed)
-    sampler = WindowSampler(args.data, read_splits("train", datasets), window=cfg.window, batch=args.batch,
-                            seed=args.seed, augment=True, mirror=args.mirror, shares=shares or None)
+    try:
+        sampler = WindowSampler(args.data, read_splits("train", datasets), window=cfg.window, batch=args.batch,
+                                seed=args.seed, augment=True, mirror=args.mirror, shares=shares or None)
+    except ValueError as e:  # --share / --mirror out of range, no cached take: one line, no traceback
+        ap.error(str(e))
     val_sampler = WindowSampler(args.data, read_splits("val", datasets), window=cfg.window, batch=args.batch,
                                 seed=99, augment=False)
     val_batches = [val_sampler.sample() for _ in range(8)]

@@ -50,8 +50,9 @@ def test_train_resume_export(tmp_path, samples_dir):
                               "--val-per-dataset", "4"]) == 0  # (the sample cache has no Bandai-1 take)
     meta = read_info(out2 / "final.safetensors")["meta"]
     assert meta["share"] == ["bandai2=1.0"]
-    with pytest.raises(SystemExit):
-        train.main(more + ["--steps", "8", "--share", "bandai2"])
+    for bad in (["bandai2"], ["bandai3=0.5"], ["bandai2=1.5"]):  # a clear usage error, not a traceback
+        with pytest.raises(SystemExit):
+            train.main(more + ["--steps", "8", "--share", *bad])
     assert meta["steps"] == 7 and meta["init"] == str(out / "final.safetensors") and meta["cpu_hours"] >= 0
     assert read_info(out2 / "final.safetensors")["config"] == read_info(out / "final.safetensors")["config"]
     # a model in the window frame trains, resumes and runs the same way; the frame is in its file
