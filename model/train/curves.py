@@ -68,14 +68,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("-o", "--out", default="docs/time_to_accuracy.png")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
-    curves = {}
+    curves, sources = {}, {}
     for spec in args.runs:
         label, _, path = spec.rpartition("=")
-        curves[label or Path(path).name] = read_curve(path)
+        label = label or Path(path).name
+        curves[label], sources[label] = read_curve(path), Path(path).expanduser().name
     summary = {}
     for label, c in curves.items():
         last = c[-1] if c else {}
-        summary[label] = {f"minutes_to_{cm:g}cm": minutes_to(c, cm) for cm in THRESHOLDS_CM}
+        summary[label] = {"source": sources[label]}  # the run folder or log under ~/.cache/mmd-runs
+        summary[label].update({f"minutes_to_{cm:g}cm": minutes_to(c, cm) for cm in THRESHOLDS_CM})
         summary[label].update(best_mpjpe=min((x["mpjpe"] for x in c), default=None), last=last)
         print(f"{label}: " + ", ".join(f"{cm:g} cm at {summary[label][f'minutes_to_{cm:g}cm']} min" for cm in THRESHOLDS_CM)
               + f"; best {summary[label]['best_mpjpe']} cm; last {last.get('mpjpe')} cm at {last.get('minutes', 0):.0f} min, step {last.get('step')}")
