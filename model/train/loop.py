@@ -170,8 +170,10 @@ def learning_rate(progress: float, step: int, peak: float, warmup: int, schedule
     return peak * w * (floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * p)))
 
 
-def fk_loss(mean: Tensor, std: Tensor, w_pos: float, w_vel: float):
-    """Auxiliary loss on FK joint positions (root-relative, metres, L1) and their per-frame velocities.
+def fk_loss(mean: Tensor, std: Tensor, w_pos: float, w_vel: float, w_hand: float = 0.0):
+    """Auxiliary loss on FK joint positions (root-relative, metres, L1) and their per-frame velocities,
+    and with ``w_hand`` on the wrists seen from the head (L1 of head -> wrist vectors, metres): what the
+    evaluation's root-from-head placement turns into the hand error.
 
     Acts on the un-normalised x0 prediction, as AvatarPoser/AGRoL-style position losses do.
     """
@@ -188,6 +190,11 @@ def fk_loss(mean: Tensor, std: Tensor, w_pos: float, w_vel: float):
         loss = w_pos * (pp - gp).abs().mean()
         if w_vel:
             loss = loss + w_vel * ((pp[:, 1:] - pp[:, :-1]) - (gp[:, 1:] - gp[:, :-1])).abs().mean() * 60.0
+        if w_hand:
+            hands = [skeleton.LEFT_WRIST, skeleton.RIGHT_WRIST]
+            rel_p = pp[..., hands, :] - pp[..., skeleton.HEAD:skeleton.HEAD + 1, :]
+            rel_g = gp[..., hands, :] - gp[..., skeleton.HEAD:skeleton.HEAD + 1, :]
+            loss = loss + w_hand * (rel_p - rel_g).abs().mean()
         return loss
 
     return aux
@@ -243,6 +250,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--t-spread", type=int, default=0, help="with --timesteps sampler, draw t within +-this")
     ap.add_argument("--fk-pos", type=float, default=0.0, help="weight of the FK joint-position L1 loss (m)")
     ap.add_argument("--fk-vel", type=float, default=0.0, help="weight of the FK joint-velocity L1 loss (m/s)")
+    ap.add_argument("--fk-hand", type=float, default=0.0,
+                    help="weight of the L1 loss on head -> wrist vectors (m), the hands as the tracking places them")
     ap.add_argument("--bf16", action="store_true", help="bf16 autocast for forward + loss (fp32 master weights)")
     ap.add_argument("--mirror", type=float, default=0.0, metavar="P",
                     help="probability that a training window is mirrored left-right (body.mirror); 0: off")
@@ -345,7 +354,8 @@ def main(argv: list[str] | None = None) -> int:
         step = 0
         mean, std = estimate_normalisation(sampler, canonical=cfg.canonical)
     mean_d, std_d = mean.to(device), std.to(device)
-    aux = fk_loss(mean_d, std_d, args.fk_pos, args.fk_vel) if (args.fk_pos or args.fk_vel) else None
+    aux = (fk_loss(mean_d, std_d, args.fk_pos, args.fk_vel, args.fk_hand)
+           if (args.fk_pos or args.fk_vel or args.fk_hand) else None)
     g = torch.Generator().manual_seed(args.seed + step)
     start_step = step
 
@@ -487,7 +497,7 @@ def metric_windows(data, stems, window: int, n: int) -> list[tuple[Tensor, Tenso
 def run_meta(args: dict, datasets, step: int, minutes: float, choice: dict) -> dict:
     """Provenance stored in exported weights: data, licence, recipe, steps, CPU-hours."""
     threads = args.get("threads") or torch.get_num_threads()
-    keys = ("batch", "lr", "schedule", "warmup", "timesteps", "t_spread", "fk_pos", "fk_vel", "weight_decay",
+    keys = ("batch", "lr", "schedule", "warmup", "timesteps", "t_spread", "fk_pos", "fk_vel", "fk_hand", "weight_decay",
             "ema", "config", "init", "bf16", "mirror", "share")
     return {"data": data_note(datasets), "licence": "CC BY-NC 4.0 (non-commercial)", "licence_note": LICENCE_NOTE,
             "steps": step, "train_minutes": minutes, "cpu_hours": round(minutes / 60 * threads, 2),

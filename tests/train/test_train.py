@@ -105,6 +105,16 @@ def test_fk_loss_is_zero_at_the_target_and_pulls_towards_it():
     loss = aux(pred, x0)
     loss.backward()
     assert loss.item() > 0 and torch.isfinite(pred.grad).all() and pred.grad.abs().sum() > 0
+    # the hand term sees only the head -> wrist vectors: a turn of a leg leaves it at zero
+    hand = train.fk_loss(mean, std, w_pos=0.0, w_vel=0.0, w_hand=1.0)
+    from model.body import features as Fe
+    from model.geom.rotations import axis_angle_to_matrix
+    legs = Fe.pose_from_6d(x0).clone()
+    legs[..., 4, :, :] = axis_angle_to_matrix(torch.tensor([0.7, 0.0, 0.0])) @ legs[..., 4, :, :]
+    assert hand(Fe.pose_to_6d(legs), x0).item() == pytest.approx(0.0, abs=1e-6)
+    arm = Fe.pose_from_6d(x0).clone()
+    arm[..., 18, :, :] = axis_angle_to_matrix(torch.tensor([0.0, 0.7, 0.0])) @ arm[..., 18, :, :]
+    assert hand(Fe.pose_to_6d(arm), x0).item() > 1e-3
 
 
 @pytest.mark.parametrize("canonical", [False, True])
