@@ -212,6 +212,40 @@ class KernelConvSiLU(torch.autograd.Function):
         return gsrc, None, gw, gb
 
 
+def _scan_train_fwd(x: Tensor, dbc: Tensor, R: int, W: Tensor, dtb: Tensor, A: Tensor, D: Tensor,
+                    xz: Tensor) -> tuple[Tensor, tuple]:
+    """One mamba_scan_train_fwd call: (y, the tensors _scan_train_bwd needs). dbc and xz are read in
+    bfloat16 when both are (bf16 autocast), else in float32; y comes out in that dtype."""
+    G, B, L, E = x.shape
+    N = A.shape[-1]
+    dtype = dbc.dtype if dbc.dtype == xz.dtype and dbc.dtype in _IO_DTYPES else torch.float32
+    x = _io(x, torch.float32)
+    dbc, xz = _io(dbc, dtype), _io(xz, dtype)
+    W32, b32, A32, D32 = (_io(t, torch.float32) for t in (W, dtb.reshape(G, E), A, D))
+    y = torch.empty(G, B, L, E, dtype=dtype)
+    load().mamba_scan_train_fwd(_ptr(x), _ptr(dbc), dbc.shape[-1], R, _ptr(W32), _ptr(b32), _ptr(A32), _ptr(D32),
+                                _ptr(xz[..., E:]), 2 * E, _ptr(y), G, B, L, E, N, int(dtype == torch.bfloat16))
+    return y, (x, dbc, W32, b32, A32, D32, xz)
+
+
+def _scan_train_bwd(saved, R: int, gy: Tensor) -> tuple[Tensor, ...]:
+    """One mamba_scan_train_bwd call: (gx, gdbc, gW, gdtb (G, E), gA, gD, gxz) with gxz (G, B, L, 2E) holding
+    z's gradient in its second half (the first half zeroed, for the conv's gradient to go there)."""
+    x, dbc, W, dtb, A, D, xz = saved
+    G, B, L, E = x.shape
+    N, P = A.shape[-1], dbc.shape[-1]
+    gy = _io(gy, dbc.dtype)
+    gx, gxz, gdbc = torch.empty_like(x), torch.empty(G, B, L, 2 * E), torch.empty(G, B, L, P)
+    gW, gdtb, gA, gD = torch.empty_like(W), torch.empty_like(dtb), torch.empty_like(A), torch.empty_like(D)
+    nblk = (E + _EB - 1) // _EB
+    part, wpart, apart = torch.empty(G * B * nblk, L, P), torch.empty(G * B, E, R + 2), torch.empty(G * B, E, N)
+    load().mamba_scan_train_bwd(_ptr(x), _ptr(dbc), P, R, _ptr(W), _ptr(dtb), _ptr(A), _ptr(D), _ptr(xz[..., E:]),
+                                2 * E, _ptr(gy), _ptr(gx), _ptr(gxz[..., E:]), 2 * E, _ptr(gdbc), _ptr(gW),
+                                _ptr(gdtb), _ptr(gA), _ptr(gD), _ptr(part), _ptr(wpart), _ptr(apart),
+                                G, B, L, E, N, int(dbc.dtype == torch.bfloat16))
+    return gx, gdbc, gW, gdtb, gA, gD, gxz
+
+
 class KernelMambaScan(torch.autograd.Function):
     """y = (scan(x, delta, A, B, C) + D x) * SiLU(z), delta = softplus(dt_in W + dtb), on the CPU with the
     compiled kernels: the training twin of scan_fused (everything of a Mamba mixer between x_proj and
@@ -228,33 +262,14 @@ class KernelMambaScan(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x: Tensor, dbc: Tensor, R: int, W: Tensor, dtb: Tensor, A: Tensor, D: Tensor,
                 xz: Tensor) -> Tensor:
-        G, B, L, E = x.shape
-        N = A.shape[-1]
-        dtype = dbc.dtype if dbc.dtype == xz.dtype and dbc.dtype in _IO_DTYPES else torch.float32
-        x = _io(x, torch.float32)
-        dbc, xz = _io(dbc, dtype), _io(xz, dtype)
-        W32, b32, A32, D32 = (_io(t, torch.float32) for t in (W, dtb.reshape(G, E), A, D))
-        y = torch.empty(G, B, L, E, dtype=dtype)
-        load().mamba_scan_train_fwd(_ptr(x), _ptr(dbc), dbc.shape[-1], R, _ptr(W32), _ptr(b32), _ptr(A32), _ptr(D32),
-                                    _ptr(xz[..., E:]), 2 * E, _ptr(y), G, B, L, E, N, int(dtype == torch.bfloat16))
-        ctx.save_for_backward(x, dbc, W32, b32, A32, D32, xz)
+        y, saved = _scan_train_fwd(x, dbc, R, W, dtb, A, D, xz)
+        ctx.save_for_backward(*saved)
         ctx.R, ctx.dtb_shape = R, dtb.shape
         return y
 
     @staticmethod
     def backward(ctx, gy: Tensor):
-        x, dbc, W, dtb, A, D, xz = ctx.saved_tensors
-        G, B, L, E = x.shape
-        N, R, P = A.shape[-1], ctx.R, dbc.shape[-1]
-        gy = _io(gy, dbc.dtype)
-        gx, gxz, gdbc = torch.empty_like(x), torch.empty(G, B, L, 2 * E), torch.empty(G, B, L, P)
-        gW, gdtb, gA, gD = torch.empty_like(W), torch.empty_like(dtb), torch.empty_like(A), torch.empty_like(D)
-        nblk = (E + _EB - 1) // _EB
-        part, wpart, apart = torch.empty(G * B * nblk, L, P), torch.empty(G * B, E, R + 2), torch.empty(G * B, E, N)
-        load().mamba_scan_train_bwd(_ptr(x), _ptr(dbc), P, R, _ptr(W), _ptr(dtb), _ptr(A), _ptr(D), _ptr(xz[..., E:]),
-                                    2 * E, _ptr(gy), _ptr(gx), _ptr(gxz[..., E:]), 2 * E, _ptr(gdbc), _ptr(gW),
-                                    _ptr(gdtb), _ptr(gA), _ptr(gD), _ptr(part), _ptr(wpart), _ptr(apart),
-                                    G, B, L, E, N, int(dbc.dtype == torch.bfloat16))
+        gx, gdbc, gW, gdtb, gA, gD, gxz = _scan_train_bwd(ctx.saved_tensors, ctx.R, gy)
         return gx, gdbc, None, gW, gdtb.reshape(ctx.dtb_shape), gA, gD, gxz
 
 
@@ -277,48 +292,33 @@ class KernelMambaInner(torch.autograd.Function):
     def forward(ctx, xz: Tensor, E: int, conv_w: Tensor, conv_b: Tensor, Wx: Tensor, R: int, W: Tensor, dtb: Tensor,
                 A: Tensor, D: Tensor, mm_dtype: torch.dtype) -> Tensor:
         G, B, L, _ = xz.shape
-        N, K, P = A.shape[-1], conv_w.shape[-1], Wx.shape[-1]
-        lib = load()
+        K, P = conv_w.shape[-1], Wx.shape[-1]
         src, sx = _rows(xz if xz.dtype in _IO_DTYPES else xz[..., :E].float())  # x read in place
         cw, cb = conv_w.contiguous(), conv_b.contiguous()
         x = torch.empty(G, B, L, E)
         xm = torch.empty(G, B, L, E, dtype=torch.bfloat16) if mm_dtype == torch.bfloat16 else None
-        lib.mamba_conv_silu_fwd_train(_ptr(src), sx, _ptr(cw), _ptr(cb), _ptr(x), None if xm is None else _ptr(xm),
-                                      G, B, L, E, K, int(src.dtype == torch.bfloat16))
+        load().mamba_conv_silu_fwd_train(_ptr(src), sx, _ptr(cw), _ptr(cb), _ptr(x), None if xm is None else _ptr(xm),
+                                         G, B, L, E, K, int(src.dtype == torch.bfloat16))
         xm, Wm = x.to(mm_dtype) if xm is None else xm, Wx.to(mm_dtype)  # (the conv wrote x in bf16 as well)
         dbc = torch.bmm(xm.view(G, B * L, E), Wm).view(G, B, L, P)
-        dtype = dbc.dtype if dbc.dtype == xz.dtype and dbc.dtype in _IO_DTYPES else torch.float32
-        dbc, xzs = _io(dbc, dtype), _io(xz, dtype)
-        W32, b32, A32, D32 = (_io(t, torch.float32) for t in (W, dtb.reshape(G, E), A, D))
-        y = torch.empty(G, B, L, E, dtype=dtype)
-        lib.mamba_scan_train_fwd(_ptr(x), _ptr(dbc), P, R, _ptr(W32), _ptr(b32), _ptr(A32), _ptr(D32),
-                                 _ptr(xzs[..., E:]), 2 * E, _ptr(y), G, B, L, E, N, int(dtype == torch.bfloat16))
-        ctx.save_for_backward(src, cw, cb, x, xm, Wm, dbc, W32, b32, A32, D32, xzs)
+        y, saved = _scan_train_fwd(x, dbc, R, W, dtb, A, D, xz)
+        ctx.save_for_backward(src, cw, cb, xm, Wm, *saved)
         ctx.sx, ctx.R, ctx.dtb_shape = sx, R, dtb.shape
         return y
 
     @staticmethod
     def backward(ctx, gy: Tensor):
-        src, cw, cb, x, xm, Wm, dbc, W, dtb, A, D, xzs = ctx.saved_tensors
-        G, B, L, E = x.shape
-        N, R, P, K = A.shape[-1], ctx.R, dbc.shape[-1], cw.shape[-1]
-        lib = load()
-        gy = _io(gy, dbc.dtype)
-        gx, gxz, gdbc = torch.empty_like(x), torch.empty(G, B, L, 2 * E), torch.empty(G, B, L, P)
-        gW, gdtb, gA, gD = torch.empty_like(W), torch.empty_like(dtb), torch.empty_like(A), torch.empty_like(D)
-        nblk = (E + _EB - 1) // _EB
-        part, wpart, apart = torch.empty(G * B * nblk, L, P), torch.empty(G * B, E, R + 2), torch.empty(G * B, E, N)
-        lib.mamba_scan_train_bwd(_ptr(x), _ptr(dbc), P, R, _ptr(W), _ptr(dtb), _ptr(A), _ptr(D), _ptr(xzs[..., E:]),
-                                 2 * E, _ptr(gy), _ptr(gx), _ptr(gxz[..., E:]), 2 * E, _ptr(gdbc), _ptr(gW),
-                                 _ptr(gdtb), _ptr(gA), _ptr(gD), _ptr(part), _ptr(wpart), _ptr(apart),
-                                 G, B, L, E, N, int(dbc.dtype == torch.bfloat16))
+        src, cw, cb, xm, Wm, *saved = ctx.saved_tensors
+        G, B, L, E = xm.shape
+        P, K = saved[1].shape[-1], cw.shape[-1]
+        gx, gdbc, gW, gdtb, gA, gD, gxz = _scan_train_bwd(saved, ctx.R, gy)  # gxz: z's half written
         gm = gdbc.to(Wm.dtype).view(G, B * L, P)                 # x_proj's backward, as autograd's bmm
         gx += torch.bmm(gm, Wm.transpose(1, 2)).view(G, B, L, E)
         gWx = torch.bmm(xm.view(G, B * L, E).transpose(1, 2), gm).float()
         gcw, gcb = torch.empty_like(cw), torch.empty_like(cb)
         cpart = torch.empty(G * B, E, K + 1)
-        lib.mamba_conv_silu_bwd(_ptr(src), ctx.sx, _ptr(cw), _ptr(cb), _ptr(gx), _ptr(gxz), 2 * E, _ptr(gcw),
-                                _ptr(gcb), _ptr(cpart), G, B, L, E, K, 0, int(src.dtype == torch.bfloat16))
+        load().mamba_conv_silu_bwd(_ptr(src), ctx.sx, _ptr(cw), _ptr(cb), _ptr(gx), _ptr(gxz), 2 * E, _ptr(gcw),
+                                   _ptr(gcb), _ptr(cpart), G, B, L, E, K, 0, int(src.dtype == torch.bfloat16))
         return gxz, None, gcw, gcb, gWx, None, gW, gdtb.reshape(ctx.dtb_shape), gA, gD, None
 
 
