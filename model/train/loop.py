@@ -358,6 +358,10 @@ def main(argv: list[str] | None = None) -> int:
            if (args.fk_pos or args.fk_vel or args.fk_hand) else None)
     g = torch.Generator().manual_seed(args.seed + step)
     start_step = step
+    if init is not None:  # the starting file's own segments, so the provenance stays whole
+        history.extend({"segment": s.get("recipe"), "step": s["from_step"]}
+                       for s in init.meta.get("segments", []) if "from_step" in s)
+    history.append({"segment": recipe(vars(args), datasets), "step": step, "time": elapsed0})
 
     t0 = time.time()
     last_val = last_ckpt = t0
@@ -411,12 +415,15 @@ def main(argv: list[str] | None = None) -> int:
                 last_ckpt = time.time()
     finally:
         bar.close()
+    loop_s = time.time() - t0
+    print(f"trained {step - start_step} steps in {loop_s:.2f} s"
+          + (f" ({loop_s / (step - start_step):.3f} s/step)" if step > start_step else ""))
     validate()
     save_checkpoint(ckpt_path, model, ema, opt, step, mean, std, cfg, history)
     plot_history(history, out / "loss.png")
     final, choice = pick_final_weights(model, ema, diffusion, metric_batches, mean, std, device)
     minutes = round(trained_seconds(history) / 60, 1)
-    meta = {**run_meta(vars(args), datasets, step, minutes, choice), "device": device}
+    meta = {**run_meta(vars(args), datasets, step, minutes, choice, history), "device": device}
     path = save_weights(out / "final.safetensors", final, cfg, mean, std, meta)
     print(f"exported {path}")
     return 0
@@ -482,7 +489,8 @@ def export_checkpoint(run_dir: str | Path, target: str | Path, dtype: torch.dtyp
                              r.args.get("val_windows", 128))
     model, choice = pick_final_weights(r.model, r.ema, Diffusion(), batches, r.mean, r.std, "cpu")
     minutes = round(trained_seconds(r.history) / 60, 1)
-    meta = {**run_meta(r.args, r.datasets, r.step, minutes, choice), "stored_dtype": str(dtype).replace("torch.", "")}
+    meta = {**run_meta(r.args, r.datasets, r.step, minutes, choice, r.history),
+            "stored_dtype": str(dtype).replace("torch.", "")}
     cfg = dataclasses.replace(r.config, **(settings or {}))
     return save_weights(target, model, cfg, r.mean, r.std, meta, dtype=dtype)
 
@@ -494,14 +502,37 @@ def metric_windows(data, stems, window: int, n: int) -> list[tuple[Tensor, Tenso
     return [mval.sample() for _ in range(max(1, n // 32))]
 
 
-def run_meta(args: dict, datasets, step: int, minutes: float, choice: dict) -> dict:
-    """Provenance stored in exported weights: data, licence, recipe, steps, CPU-hours."""
+RECIPE_KEYS = ("batch", "lr", "schedule", "warmup", "timesteps", "t_spread", "fk_pos", "fk_vel", "fk_hand",
+               "weight_decay", "ema", "config", "init", "bf16", "mirror", "share")
+
+
+def recipe(args: dict, datasets) -> dict:
+    """What one training process ran with (a segment of a run: each resume may change the rate or the data)."""
+    return {"datasets": list(datasets), "minutes": args.get("minutes"), **{k: args.get(k) for k in RECIPE_KEYS}}
+
+
+def segments(history: list, final_step: int) -> list[dict]:
+    """The run's segments from its history, oldest first: steps from..to and each one's recipe. Steps
+    trained before segments were recorded (older checkpoints) come first with recipe None."""
+    marks = [(h["step"], h["segment"]) for h in history if "segment" in h]
+    if not marks or marks[0][0] > 0:
+        marks.insert(0, (0, None))
+    out = []
+    for i, (start, rec) in enumerate(marks):
+        end = marks[i + 1][0] if i + 1 < len(marks) else final_step
+        if end > start or i + 1 == len(marks):
+            out.append({"from_step": start, "to_step": end, "recipe": rec})
+    return out
+
+
+def run_meta(args: dict, datasets, step: int, minutes: float, choice: dict, history: list | None = None) -> dict:
+    """Provenance stored in exported weights: data, licence, recipe (the last segment's, and every
+    segment's under "segments"), steps, CPU-hours."""
     threads = args.get("threads") or torch.get_num_threads()
-    keys = ("batch", "lr", "schedule", "warmup", "timesteps", "t_spread", "fk_pos", "fk_vel", "fk_hand", "weight_decay",
-            "ema", "config", "init", "bf16", "mirror", "share")
     return {"data": data_note(datasets), "licence": "CC BY-NC 4.0 (non-commercial)", "licence_note": LICENCE_NOTE,
             "steps": step, "train_minutes": minutes, "cpu_hours": round(minutes / 60 * threads, 2),
-            "threads": threads, **{k: args.get(k) for k in keys}, **choice}
+            "threads": threads, **{k: args.get(k) for k in RECIPE_KEYS}, **choice,
+            "segments": segments(history or [], step)}
 
 
 if __name__ == "__main__":

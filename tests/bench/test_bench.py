@@ -103,3 +103,20 @@ def test_train_ab_times_a_revision_and_the_working_tree(tmp_path: Path) -> None:
     a, b = train_ab.time_tree(old, "mmd_tiny", 1), train_ab.time_tree(ROOT, "mmd_tiny", 1)
     assert a["mmd_tiny"]["s"] > 0 and b["mmd_tiny"]["s"] > 0
     assert a["mmd_tiny"]["hash"] == b["mmd_tiny"]["hash"]
+
+
+@pytest.mark.slow
+def test_train_cli_times_model_train_steps(tmp_path: Path, samples_dir: Path) -> None:
+    """model.bench.train_cli: the marginal step time of model.train runs (the loop reports its own time)."""
+    from model.bench import train_cli
+    from model.corpus import dataset
+
+    cache = tmp_path / "cache"
+    dataset.build_cache(sorted(samples_dir.glob("*.bvh")), cache, progress=False)
+    res = train_cli.measure(["mmd_tiny"], str(cache), 1, 3, threads=1, rounds=1, extra=["--datasets", "bandai2"])
+    row = res["mmd_tiny"]
+    assert row["steps"] == [1, 3] and len(row["rounds"]) == 1
+    assert row["rounds"][0]["long_s"] > 0 and row["rounds"][0]["short_s"] > 0
+    assert row["s_per_step"] == row["rounds"][0]["marginal_s_per_step"]
+    with pytest.raises(ValueError, match="two step counts"):
+        train_cli.measure(["mmd_tiny"], str(cache), 3, 3, threads=1, rounds=1)

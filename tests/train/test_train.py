@@ -24,6 +24,10 @@ def test_train_resume_export(tmp_path, samples_dir):
     assert train.main(common + ["--steps", "5"]) == 0  # resumes at step 3
     info = read_info(out / "final.safetensors")
     assert info["meta"]["steps"] == 5
+    # each process is a segment of the run, with its own recipe (a resume may change the rate or the data)
+    segs = info["meta"]["segments"]
+    assert [(g["from_step"], g["to_step"]) for g in segs] == [(0, 3), (3, 5)]
+    assert all(g["recipe"]["config"] == "mmd_tiny" and g["recipe"]["batch"] == 4 for g in segs)
     assert "CC BY-NC" in info["meta"]["licence"]
     assert json.loads((out / "final.json").read_text())["config"]["latent"] == 16
     rec = Reconstructor(out / "final.safetensors", device="cpu")
@@ -50,6 +54,8 @@ def test_train_resume_export(tmp_path, samples_dir):
                               "--val-per-dataset", "4"]) == 0  # (the sample cache has no Bandai-1 take)
     meta = read_info(out2 / "final.safetensors")["meta"]
     assert meta["share"] == ["bandai2=1.0"]
+    assert [(g["from_step"], g["to_step"]) for g in meta["segments"]] == [(0, 3), (3, 5), (5, 7)]
+    assert meta["segments"][-1]["recipe"]["share"] == ["bandai2=1.0"] and meta["segments"][0]["recipe"]["share"] == []
     for bad in (["bandai2"], ["bandai3=0.5"], ["bandai2=1.5"]):  # a clear usage error, not a traceback
         with pytest.raises(SystemExit):
             train.main(more + ["--steps", "8", "--share", *bad])
@@ -64,6 +70,15 @@ def test_train_resume_export(tmp_path, samples_dir):
     assert read_info(out3 / "final.safetensors")["meta"]["steps"] == 3
     rec3 = Reconstructor(out3 / "final.safetensors", device="cpu")
     assert rec3.cfg.canonical and torch.isfinite(rec3.run(torch.zeros(20, 54), steps=2).local_rot).all()
+
+
+def test_segments_of_an_older_history_start_with_the_unrecorded_steps():
+    hist = [{"step": 50, "loss": 1.0, "time": 9.0}, {"segment": {"lr": 2e-4}, "step": 100, "time": 10.0},
+            {"segment": {"lr": 1e-4}, "step": 100, "time": 10.0}, {"segment": {"lr": 5e-5}, "step": 150}]
+    assert train.segments(hist, 180) == [{"from_step": 0, "to_step": 100, "recipe": None},
+                                         {"from_step": 100, "to_step": 150, "recipe": {"lr": 1e-4}},
+                                         {"from_step": 150, "to_step": 180, "recipe": {"lr": 5e-5}}]
+    assert train.segments([], 0) == [{"from_step": 0, "to_step": 0, "recipe": None}]
 
 
 def test_learning_rate_warms_up_then_decays_to_the_floor():
