@@ -187,17 +187,27 @@ def build_cache(src: str | Path | Sequence[str | Path], cache_dir: str | Path, f
                 with np.load(out, allow_pickle=False) as z:
                     frames = int(z["pose6d"].shape[0])
             else:
-                motion = load_motion(f, joint_map=joint_map, fps=fps)
-                arrays = take_arrays(motion)
-                tmp = out.with_name(out.stem + ".tmp.npz")
-                np.savez(tmp, content=np.array(content), style=np.array(style), **arrays)
-                tmp.replace(out)
-                frames = int(arrays["pose6d"].shape[0])
+                frames = write_take(takes_dir, stem, take_arrays(load_motion(f, joint_map=joint_map, fps=fps)),
+                                    content, style)
             index["takes"][stem] = {"frames": frames, "content": content, "style": style}
         except Exception as e:  # noqa: BLE001 - a bad take is reported and skipped, never fatal
             index["failed"][stem] = f"{type(e).__name__}: {e}"
             bar.write(f"FAILED {f}: {e}")
     index["seconds"] = round(time.time() - t0, 1)
+    return write_index(cache_dir, index)
+
+
+def write_take(takes_dir: Path, stem: str, arrays: dict[str, np.ndarray], content: str, style: str) -> int:
+    """Write one take's cache file (through a temporary name, so a crash leaves no half file); its frames."""
+    out = takes_dir / f"{stem}.npz"
+    tmp = out.with_name(out.stem + ".tmp.npz")
+    np.savez(tmp, content=np.array(content), style=np.array(style), **arrays)
+    tmp.replace(out)
+    return int(arrays["pose6d"].shape[0])
+
+
+def write_index(cache_dir: Path, index: dict) -> dict:
+    """Total the frames and write <cache>/index.json."""
     index["frames"] = sum(t["frames"] for t in index["takes"].values())
     (cache_dir / "index.json").write_text(json.dumps(index, indent=1, sort_keys=True))
     return index

@@ -161,3 +161,32 @@ class Zero(torch.nn.Module):
 
     def forward(self, x, t, sp):
         return torch.zeros_like(x)
+
+
+@pytest.mark.slow
+def test_gpu_run_script_trains_from_a_compact_kit(tmp_path, samples_dir):
+    """model/train/gpu_run.sh end to end on the CPU (tiny config, the pure-torch scan a GPU without
+    mamba_ssm takes): unpack the kit, train, export into $OUT."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from model.corpus import compact
+
+    root = Path(__file__).resolve().parents[2]
+    cache = tmp_path / "cache"
+    dataset.build_cache(sorted(samples_dir.glob("*.bvh")), cache, progress=False)
+    kit = tmp_path / "kit.npz"
+    compact.pack(cache, sorted(p.stem for p in (cache / "takes").glob("*.npz")), kit)
+    out = tmp_path / "out"
+    out.mkdir()
+    env = {**os.environ, "OUT": str(out), "KIT": str(kit), "WORK": str(tmp_path / "work"), "CONFIG": "mmd_tiny",
+           "DEVICE": "cpu", "BATCH": "4", "STEPS": "2", "MINUTES": "5", "SHARE": "", "DATASETS": "bandai2",
+           "PYTHON": sys.executable, "OMP_NUM_THREADS": "1", "SET": 'scan_path="torch"'}
+    res = subprocess.run(["bash", str(root / "model" / "train" / "gpu_run.sh")], cwd=root, env=env,
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert read_info(out / "gpu_weights.safetensors")["meta"]["steps"] == 2
+    assert (out / "loss.png").is_file() and "trained 2 steps" in (out / "train.log").read_text()
+    assert json.loads((out / "config.json").read_text())["config"]["scan_path"] == "torch"

@@ -22,6 +22,7 @@ Paths:
 """
 from __future__ import annotations
 
+import functools
 import importlib.util
 import math
 from functools import lru_cache
@@ -50,8 +51,14 @@ def selective_scan(x: Tensor, delta: Tensor, A: Tensor, Bm: Tensor, Cm: Tensor, 
     if path == "kernel":
         y = scan_cpu.KernelScan.apply(x, delta, _per_sample(A, x.shape[0]), Bm, Cm)
     elif path == "torch":
-        grad = torch.is_grad_enabled() and any(t.requires_grad for t in (x, delta, A, Bm, Cm))
-        y = _TorchScan.apply(x, delta, _per_sample(A, x.shape[0]), Bm, Cm, grad)
+        # in float32 with autocast off on any device (under bf16 autocast delta / B / C arrive in bf16, and the
+        # matmuls inside would drop to bf16), as the compiled kernels do; autograd casts the gradients back
+        ins = [x, delta, _per_sample(A, x.shape[0]), Bm, Cm]
+        dt = functools.reduce(torch.promote_types, [t.dtype for t in ins], torch.float32)  # float32 or wider
+        ins = [t.to(dt) for t in ins]
+        grad = torch.is_grad_enabled() and any(t.requires_grad for t in ins)
+        with torch.autocast(x.device.type, enabled=False):
+            y = _TorchScan.apply(*ins, grad).to(x.dtype)
     elif path == "reference":
         y = selective_scan_reference(x, delta, A, Bm, Cm)
     elif path == "cuda":

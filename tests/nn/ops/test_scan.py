@@ -54,3 +54,22 @@ def test_auto_and_fast_choose_a_compiled_or_torch_path():
     assert torch.allclose(y1, y2, atol=1e-5)
     with pytest.raises(ValueError):
         selective_scan(*args, path="nope")
+
+
+def test_torch_path_under_bf16_autocast_scans_in_float32():
+    """What a GPU without mamba_ssm trains with: under autocast delta / B / C come in bf16; the torch path
+    scans in float32 (autocast off inside), returns x's dtype, and its gradients are the fp32 ones of the
+    rounded inputs."""
+    x, delta, A, Bm, Cm, _ = inputs(2, 24, 40, 16)
+    low = [t.detach().to(torch.bfloat16).requires_grad_() for t in (delta, Bm, Cm)]
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y = selective_scan(x, low[0], A, low[1], low[2], path="torch")
+    assert y.dtype == torch.float32
+    g = torch.autograd.grad(y.sum(), [x, A, *low])
+    assert [t.dtype for t in g] == [torch.float32, torch.float32] + [torch.bfloat16] * 3
+    ref_in = [x.detach().requires_grad_(), A.detach().requires_grad_()] + [t.detach().float().requires_grad_() for t in low]
+    y_ref = selective_scan(ref_in[0], ref_in[2], ref_in[1], ref_in[3], ref_in[4], path="reference")
+    assert rel(y.detach(), y_ref.detach()) < 1e-5
+    g_ref = torch.autograd.grad(y_ref.sum(), ref_in)
+    for a, b in zip(g[:2], g_ref[:2]):
+        assert rel(a, b) < 1e-4
