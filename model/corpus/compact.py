@@ -178,17 +178,17 @@ def unpack(path: str | Path, cache_dir: str | Path, workers: int = 1, progress: 
 
 
 def round_trip_error(original: Motion, packed: Motion) -> dict[str, float]:
-    """How far an unpacked take is from the cache's: MPJPE (cm) and rotation error (deg) of the frames both
-    have, through the protocol's FK (male rest joints)."""
+    """How far an unpacked take is from the cache's, over the frames both have: mean joint position error
+    (cm, FK with the male rest joints) and mean joint rotation angle (deg)."""
     from ..body import skeleton
-    from ..eval import metrics
 
     n = min(original.num_frames, packed.num_frames)
     rest = skeleton.rest_joints("male", dtype=torch.float64)
     a = skeleton.forward_kinematics(original.local_rot[:n].double(), original.trans[:n].double(), rest)[0]
     b = skeleton.forward_kinematics(packed.local_rot[:n].double(), packed.trans[:n].double(), rest)[0]
-    return {"mpjpe_cm": float(metrics.position_error(b, a)),
-            "mpjre_deg": float(metrics.rotation_error(packed.local_rot[:n], original.local_rot[:n]))}
+    rel = original.local_rot[:n].double().transpose(-1, -2) @ packed.local_rot[:n].double()
+    cos = ((rel.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
+    return {"mpjpe_cm": float((a - b).norm(dim=-1).mean() * 100), "mpjre_deg": float(torch.rad2deg(cos.acos()).mean())}
 
 
 def main(argv: list[str] | None = None) -> int:
