@@ -40,11 +40,14 @@ def plot(curves: dict[str, list[dict]], out: str | Path) -> Path:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), dpi=120)
-    for label, c in curves.items():
+    rows = (len(curves) + 1) // 2
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8 + 0.22 * rows), dpi=120)
+    colours = plt.get_cmap("tab20")
+    for i, (label, c) in enumerate(curves.items()):  # 20 distinct colours, every other line dashed
         t = [x["minutes"] for x in c]
-        axes[0].plot(t, [x["mpjpe"] for x in c], "o-", ms=2.5, lw=1.3, label=label)
-        axes[1].plot(t, [x["jitter"] for x in c], "o-", ms=2.5, lw=1.3, label=label)
+        style = dict(color=colours(i % 20), ls="-" if i % 2 == 0 else "--", marker="o", ms=2.5, lw=1.3, label=label)
+        axes[0].plot(t, [x["mpjpe"] for x in c], **style)
+        axes[1].plot(t, [x["jitter"] for x in c], **style)
     for cm in THRESHOLDS_CM:
         axes[0].axhline(cm, color="grey", lw=0.6, ls=":")
     axes[0].set_ylabel("validation MPJPE [cm]")
@@ -53,8 +56,9 @@ def plot(curves: dict[str, list[dict]], out: str | Path) -> Path:
         ax.set_xlabel("wall-clock minutes (one CPU thread per run)")
         ax.set_yscale("log")
         ax.grid(alpha=0.3, which="both")
-    axes[0].legend(fontsize=8)
-    fig.tight_layout()
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=7.5, frameon=False)  # below, off the curves
+    fig.tight_layout(rect=(0, 0.06 * rows / 2 + 0.04, 1, 1))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out)
