@@ -8,7 +8,7 @@ Per take, only what the rest is computed from: the local joint rotations and the
 `step`-th frame (default 2: 30 of the cache's 60 fps). Rotations are unit quaternions with a continuous sign,
 quantised to int16 (1/32767: under 0.01 degrees), differenced over time, each joint component's series
 split into byte planes and lzma-compressed (neighbouring frames differ by small integers, so the high bytes
-are nearly constant): ~40 bytes per cache frame against 744 in the cache. Translation: 0.1 mm steps,
+are nearly constant): ~51 bytes per cache frame against 744 in the cache (the Bandai train + val kit: 35.9 MiB). Translation: 0.1 mm steps,
 compressed the same way. The Bandai BVH files are 30 fps, so step 2 drops only the cache's interpolated
 frames. Unpacking
 resamples back to the cache's rate (slerp, linear translation) and recomputes pose6d and the tracking input
