@@ -20,6 +20,7 @@ import torch
 from ..body.motion import Motion
 from ..errors import OptionError
 from ..geom.rotations import matrix_to_quaternion, quaternion_to_matrix
+from ..mocap.target import continuous_quaternions
 
 __all__ = ["smooth_motion", "smooth_transforms", "gaussian_filter", "DEFAULT_SIGMA_S"]
 
@@ -43,10 +44,7 @@ def gaussian_filter(x: np.ndarray, sigma: float) -> np.ndarray:
 
 def _smooth_rotations(rot: torch.Tensor, sigma: float) -> torch.Tensor:
     """Rotation matrices (N, ..., 3, 3) low-passed along axis 0 as sign-continuous quaternions (float64)."""
-    q = matrix_to_quaternion(rot.double()).numpy()            # (N, ..., 4)
-    dots = np.sum(q[1:] * q[:-1], axis=-1)
-    flips = np.cumprod(np.where(dots < 0, -1.0, 1.0), axis=0)
-    q[1:] *= flips[..., None]
+    q = continuous_quaternions(matrix_to_quaternion(rot.double()).numpy())   # (N, ..., 4)
     q = gaussian_filter(q, sigma)
     q /= np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
     return quaternion_to_matrix(torch.from_numpy(q))

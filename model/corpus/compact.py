@@ -8,10 +8,9 @@ Per take, only what the rest is computed from: the local joint rotations and the
 `step`-th frame (default 2: 30 of the cache's 60 fps). Rotations are unit quaternions with a continuous sign,
 quantised to int16 (1/32767: under 0.01 degrees), differenced over time, each joint component's series
 split into byte planes and lzma-compressed (neighbouring frames differ by small integers, so the high bytes
-are nearly constant): ~51 bytes per cache frame against 744 in the cache (the Bandai train + val kit: 35.9 MiB). Translation: 0.1 mm steps,
-compressed the same way. The Bandai BVH files are 30 fps, so step 2 drops only the cache's interpolated
-frames. Unpacking
-resamples back to the cache's rate (slerp, linear translation) and recomputes pose6d and the tracking input
+are nearly constant): ~51 bytes per cache frame against 744 in the cache (the Bandai train + val kit: 35.9
+MiB). Translation: 0.1 mm steps, compressed the same way. The Bandai BVH files are 30 fps, so step 2 drops
+only the cache's interpolated frames. Unpacking resamples back to the cache's rate (slerp, linear translation) and recomputes pose6d and the tracking input
 exactly as `dataset.take_arrays` does, so training code sees an ordinary cache (index.json, takes/*.npz).
 The error this costs is measured by `round_trip_error` (tests/corpus/test_compact.py). One .npz, no pickle.
 """
@@ -30,8 +29,9 @@ import torch
 from ..body import features
 from ..body.motion import Motion
 from ..errors import InputError
-from ..geom.rotations import matrix_to_quaternion, quaternion_to_matrix
+from ..geom.rotations import matrix_to_axis_angle, matrix_to_quaternion, quaternion_to_matrix
 from ..mocap.resample import resample_motion
+from ..mocap.target import continuous_quaternions
 from . import dataset
 
 FORMAT = "mmd-compact/1"
@@ -57,9 +57,7 @@ def _unplanes(z: np.ndarray, dtype: str, shape: tuple[int, ...]) -> np.ndarray:
 
 def encode_rotations(local_rot: torch.Tensor) -> np.ndarray:
     """(N, J, 3, 3) -> compressed quantised quaternion deltas (uint8), each joint component's series apart."""
-    q = matrix_to_quaternion(local_rot.double()).numpy()
-    flip = np.cumsum((q[1:] * q[:-1]).sum(-1) < 0, axis=0) % 2 == 1  # a continuous sign: small deltas
-    q[1:][flip] *= -1
+    q = continuous_quaternions(matrix_to_quaternion(local_rot.double()).numpy())  # small deltas
     qi = np.round(q * QSCALE).astype(np.int32)
     d = np.diff(qi, axis=0, prepend=0).astype(np.int16)  # |q| <= 1: every delta fits
     return _planes(np.ascontiguousarray(d.transpose(1, 2, 0)))
@@ -186,9 +184,9 @@ def round_trip_error(original: Motion, packed: Motion) -> dict[str, float]:
     rest = skeleton.rest_joints("male", dtype=torch.float64)
     a = skeleton.forward_kinematics(original.local_rot[:n].double(), original.trans[:n].double(), rest)[0]
     b = skeleton.forward_kinematics(packed.local_rot[:n].double(), packed.trans[:n].double(), rest)[0]
-    rel = original.local_rot[:n].double().transpose(-1, -2) @ packed.local_rot[:n].double()
-    cos = ((rel.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
-    return {"mpjpe_cm": float((a - b).norm(dim=-1).mean() * 100), "mpjre_deg": float(torch.rad2deg(cos.acos()).mean())}
+    angle = matrix_to_axis_angle(original.local_rot[:n].double().transpose(-1, -2) @ packed.local_rot[:n].double())
+    return {"mpjpe_cm": float((a - b).norm(dim=-1).mean() * 100),
+            "mpjre_deg": float(torch.rad2deg(angle.norm(dim=-1)).mean())}
 
 
 def main(argv: list[str] | None = None) -> int:
