@@ -170,10 +170,12 @@ def learning_rate(progress: float, step: int, peak: float, warmup: int, schedule
     return peak * w * (floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * p)))
 
 
-def fk_loss(mean: Tensor, std: Tensor, w_pos: float, w_vel: float, w_hand: float = 0.0):
-    """Auxiliary loss on FK joint positions (root-relative, metres, L1) and their per-frame velocities,
-    and with ``w_hand`` on the wrists seen from the head (L1 of head -> wrist vectors, metres): what the
-    evaluation's root-from-head placement turns into the hand error.
+def fk_loss(mean: Tensor, std: Tensor, w_pos: float, w_vel: float, w_hand: float = 0.0, w_head: float = 0.0):
+    """Auxiliary loss on FK joint positions (root-relative, metres, L1) and their per-frame velocities;
+    with ``w_hand`` on the wrists seen from the head (L1 of head -> wrist vectors, metres): what the
+    evaluation's root-from-head placement turns into the hand error; with ``w_head`` on every joint seen
+    from the head (L1, metres): that placement's whole-body error, MPJPE's own frame (a spine bent too
+    little puts the pelvis and feet too low under a tracked head, a root-relative loss barely sees it).
 
     Acts on the un-normalised x0 prediction, as AvatarPoser/AGRoL-style position losses do.
     """
@@ -195,6 +197,9 @@ def fk_loss(mean: Tensor, std: Tensor, w_pos: float, w_vel: float, w_hand: float
             rel_p = pp[..., hands, :] - pp[..., skeleton.HEAD:skeleton.HEAD + 1, :]
             rel_g = gp[..., hands, :] - gp[..., skeleton.HEAD:skeleton.HEAD + 1, :]
             loss = loss + w_hand * (rel_p - rel_g).abs().mean()
+        if w_head:
+            head = slice(skeleton.HEAD, skeleton.HEAD + 1)
+            loss = loss + w_head * ((pp - pp[..., head, :]) - (gp - gp[..., head, :])).abs().mean()
         return loss
 
     return aux
@@ -252,6 +257,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fk-vel", type=float, default=0.0, help="weight of the FK joint-velocity L1 loss (m/s)")
     ap.add_argument("--fk-hand", type=float, default=0.0,
                     help="weight of the L1 loss on head -> wrist vectors (m), the hands as the tracking places them")
+    ap.add_argument("--fk-head", type=float, default=0.0,
+                    help="weight of the L1 loss on head -> joint vectors (m), the body as the evaluation places it")
     ap.add_argument("--bf16", action="store_true", help="bf16 autocast for forward + loss (fp32 master weights)")
     ap.add_argument("--mirror", type=float, default=0.0, metavar="P",
                     help="probability that a training window is mirrored left-right (body.mirror); 0: off")
@@ -354,8 +361,8 @@ def main(argv: list[str] | None = None) -> int:
         step = 0
         mean, std = estimate_normalisation(sampler, canonical=cfg.canonical)
     mean_d, std_d = mean.to(device), std.to(device)
-    aux = (fk_loss(mean_d, std_d, args.fk_pos, args.fk_vel, args.fk_hand)
-           if (args.fk_pos or args.fk_vel or args.fk_hand) else None)
+    aux = (fk_loss(mean_d, std_d, args.fk_pos, args.fk_vel, args.fk_hand, args.fk_head)
+           if (args.fk_pos or args.fk_vel or args.fk_hand or args.fk_head) else None)
     g = torch.Generator().manual_seed(args.seed + step)
     start_step = step
     if init is not None:  # the starting file's own segments, so the provenance stays whole
@@ -502,7 +509,7 @@ def metric_windows(data, stems, window: int, n: int) -> list[tuple[Tensor, Tenso
     return [mval.sample() for _ in range(max(1, n // 32))]
 
 
-RECIPE_KEYS = ("batch", "lr", "schedule", "warmup", "timesteps", "t_spread", "fk_pos", "fk_vel", "fk_hand",
+RECIPE_KEYS = ("batch", "lr", "schedule", "warmup", "timesteps", "t_spread", "fk_pos", "fk_vel", "fk_hand", "fk_head",
                "weight_decay", "ema", "config", "init", "bf16", "mirror", "share")
 
 

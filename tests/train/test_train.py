@@ -130,6 +130,13 @@ def test_fk_loss_is_zero_at_the_target_and_pulls_towards_it():
     arm = Fe.pose_from_6d(x0).clone()
     arm[..., 18, :, :] = axis_angle_to_matrix(torch.tensor([0.0, 0.7, 0.0])) @ arm[..., 18, :, :]
     assert hand(Fe.pose_to_6d(arm), x0).item() > 1e-3
+    # the head term sees every joint from the head: a knee moves the foot under it; the head's own turn
+    # (a leaf of the 22 joints) moves nothing
+    head = train.fk_loss(mean, std, w_pos=0.0, w_vel=0.0, w_head=1.0)
+    assert head(Fe.pose_to_6d(legs), x0).item() > 1e-3
+    nod = Fe.pose_from_6d(x0).clone()
+    nod[..., 15, :, :] = axis_angle_to_matrix(torch.tensor([0.5, 0.0, 0.0])) @ nod[..., 15, :, :]
+    assert head(Fe.pose_to_6d(nod), x0).item() == pytest.approx(0.0, abs=1e-6)
 
 
 @pytest.mark.parametrize("canonical", [False, True])
