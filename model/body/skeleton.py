@@ -90,22 +90,23 @@ def forward_kinematics(local_rot: Tensor, root_trans: Tensor | None = None,
     rest = rest.to(local_rot)
     off = rest_offsets(rest)
     batch = local_rot.shape[:-3]
-    g_rot = [local_rot[..., 0, :, :]]
+    local = local_rot.unbind(-3)  # one view per joint; its backward is one stack, not 22 zero-filled copies
+    g_rot = [local[0]]
     root = rest[0].expand(batch + (3,))
     if root_trans is not None:
         root = root + root_trans
     g_pos = [root]
     for j in range(1, NUM_JOINTS):
         p = PARENTS[j]
-        g_rot.append(g_rot[p] @ local_rot[..., j, :, :])
+        g_rot.append(g_rot[p] @ local[j])
         g_pos.append(g_pos[p] + (g_rot[p] @ off[j].unsqueeze(-1)).squeeze(-1))
     return torch.stack(g_pos, dim=-2), torch.stack(g_rot, dim=-3)
 
 
 def global_to_local(global_rot: Tensor) -> Tensor:
     """Inverse of the rotation part of FK: (..., 22, 3, 3) global -> local."""
-    local = [global_rot[..., 0, :, :]]
+    glob = global_rot.unbind(-3)
+    local = [glob[0]]
     for j in range(1, NUM_JOINTS):
-        p = PARENTS[j]
-        local.append(global_rot[..., p, :, :].transpose(-1, -2) @ global_rot[..., j, :, :])
+        local.append(glob[PARENTS[j]].transpose(-1, -2) @ glob[j])
     return torch.stack(local, dim=-3)

@@ -184,8 +184,12 @@ def fk_loss(mean: Tensor, std: Tensor, w_pos: float, w_vel: float, w_hand: float
     rest = skeleton.rest_joints("male").to(mean.device)
 
     def positions(x: Tensor) -> Tensor:
-        local = features.pose_from_6d(x * std + mean)
-        return skeleton.forward_kinematics(local, None, rest)[0]
+        # float32 with autocast off: under bf16 autocast each of FK's 3x3 products became a cast and a
+        # bf16 bmm (measured 86 vs 46 ms per FK forward + backward at batch 32, 1 thread), and bf16's
+        # 8-bit mantissa put millimetres of rounding into a metre-scale chain
+        with torch.autocast(x.device.type, enabled=False):
+            local = features.pose_from_6d(x.float() * std + mean)
+            return skeleton.forward_kinematics(local, None, rest)[0]
 
     def aux(pred: Tensor, x0: Tensor) -> Tensor:
         pp, gp = positions(pred), positions(x0)
