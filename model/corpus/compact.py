@@ -10,9 +10,9 @@ quantised to int16 (1/32767: under 0.01 degrees), differenced over time, each jo
 split into byte planes and lzma-compressed (neighbouring frames differ by small integers, so the high bytes
 are nearly constant): ~51 bytes per cache frame against 744 in the cache (the Bandai train + val kit: 35.9
 MiB). Translation: 0.1 mm steps, compressed the same way. The Bandai BVH files are 30 fps, so step 2 drops
-only the cache's interpolated frames. Unpacking resamples back to the cache's rate (slerp, linear translation) and recomputes pose6d and the tracking input
-exactly as `dataset.take_arrays` does, so training code sees an ordinary cache (index.json, takes/*.npz).
-The error this costs is measured by `round_trip_error` (tests/corpus/test_compact.py). One .npz, no pickle.
+only the cache's interpolated frames. Unpacking resamples back to the cache's rate (slerp, linear
+translation) and recomputes pose6d and the tracking input exactly as `dataset.take_arrays` does, so training
+code sees an ordinary cache (index.json, takes/*.npz). The error this costs is measured by `round_trip_error` (tests/corpus/test_compact.py). One .npz, no pickle.
 """
 from __future__ import annotations
 
@@ -29,7 +29,7 @@ import torch
 from ..body import features
 from ..body.motion import Motion
 from ..errors import InputError
-from ..geom.rotations import matrix_to_axis_angle, matrix_to_quaternion, quaternion_to_matrix
+from ..geom.rotations import matrix_to_quaternion, quaternion_to_matrix, relative_angle
 from ..mocap.resample import resample_motion
 from ..mocap.target import continuous_quaternions
 from . import dataset
@@ -184,9 +184,8 @@ def round_trip_error(original: Motion, packed: Motion) -> dict[str, float]:
     rest = skeleton.rest_joints("male", dtype=torch.float64)
     a = skeleton.forward_kinematics(original.local_rot[:n].double(), original.trans[:n].double(), rest)[0]
     b = skeleton.forward_kinematics(packed.local_rot[:n].double(), packed.trans[:n].double(), rest)[0]
-    angle = matrix_to_axis_angle(original.local_rot[:n].double().transpose(-1, -2) @ packed.local_rot[:n].double())
-    return {"mpjpe_cm": float((a - b).norm(dim=-1).mean() * 100),
-            "mpjre_deg": float(torch.rad2deg(angle.norm(dim=-1)).mean())}
+    angle = relative_angle(original.local_rot[:n].double(), packed.local_rot[:n].double())
+    return {"mpjpe_cm": float((a - b).norm(dim=-1).mean() * 100), "mpjre_deg": float(torch.rad2deg(angle).mean())}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from ..body import skeleton
-from ..geom.rotations import matrix_to_axis_angle
+from ..geom.rotations import matrix_to_axis_angle, relative_angle
 
 Tensor = torch.Tensor
 
@@ -148,9 +148,7 @@ def rotation_error(pred_local_rot: Tensor, gt_local_rot: Tensor) -> float:
 def geodesic_rotation_error(pred_local_rot: Tensor, gt_local_rot: Tensor) -> np.ndarray:
     """(N, 22) geodesic angle in degrees between predicted and true local rotations (display only,
     not a Table-1 metric)."""
-    rel = pred_local_rot.double().transpose(-1, -2) @ gt_local_rot.double()
-    cos = ((rel.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1.0, 1.0)
-    return (torch.acos(cos) * RAD_TO_DEG).cpu().numpy()
+    return (relative_angle(pred_local_rot.double(), gt_local_rot.double()) * RAD_TO_DEG).cpu().numpy()
 
 
 def sequence_metrics(pred_pos: Tensor, gt_pos: Tensor, pred_local_rot: Tensor, gt_local_rot: Tensor,

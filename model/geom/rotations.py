@@ -59,6 +59,13 @@ def matrix_to_axis_angle(m: Tensor) -> Tensor:
     return quaternion_to_axis_angle(matrix_to_quaternion(m))
 
 
+def relative_angle(a: Tensor, b: Tensor) -> Tensor:
+    """(..., 3, 3) pairs -> (...) geodesic angle in radians of the turn from a to b: the axis-angle norm of
+    a^T b (through the quaternion, so near zero it is not swamped, as acos of the trace is, by how far
+    float32-made matrices are from orthonormal)."""
+    return matrix_to_axis_angle(a.transpose(-1, -2) @ b).norm(dim=-1)
+
+
 def quaternion_to_matrix(q: Tensor) -> Tensor:
     """(..., 4) wxyz -> (..., 3, 3)."""
     q = F.normalize(q, dim=-1)

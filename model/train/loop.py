@@ -196,14 +196,13 @@ def fk_loss(mean: Tensor, std: Tensor, w_pos: float, w_vel: float, w_hand: float
         loss = w_pos * (pp - gp).abs().mean()
         if w_vel:
             loss = loss + w_vel * ((pp[:, 1:] - pp[:, :-1]) - (gp[:, 1:] - gp[:, :-1])).abs().mean() * 60.0
-        if w_hand:
-            hands = [skeleton.LEFT_WRIST, skeleton.RIGHT_WRIST]
-            rel_p = pp[..., hands, :] - pp[..., skeleton.HEAD:skeleton.HEAD + 1, :]
-            rel_g = gp[..., hands, :] - gp[..., skeleton.HEAD:skeleton.HEAD + 1, :]
-            loss = loss + w_hand * (rel_p - rel_g).abs().mean()
-        if w_head:
+        if w_hand or w_head:  # every joint seen from the head; the hand term is its two wrists
             head = slice(skeleton.HEAD, skeleton.HEAD + 1)
-            loss = loss + w_head * ((pp - pp[..., head, :]) - (gp - gp[..., head, :])).abs().mean()
+            err = (pp - pp[..., head, :]) - (gp - gp[..., head, :])
+            if w_hand:
+                loss = loss + w_hand * err[..., [skeleton.LEFT_WRIST, skeleton.RIGHT_WRIST], :].abs().mean()
+            if w_head:
+                loss = loss + w_head * err.abs().mean()
         return loss
 
     return aux
