@@ -285,8 +285,7 @@ def _reconstructor(cfg: ModelConfig, device: str, weights: Path | None = None):
 
 def recording_frames(cfg: ModelConfig, windows: int) -> int:
     """Frames of a recording that Reconstructor.run cuts into exactly ``windows`` windows (default overlap)."""
-    T = cfg.window
-    return T + (windows - 1) * (T - T // 6)
+    return cfg.window + (windows - 1) * (cfg.window - cfg.default_overlap())
 
 
 @dataclass

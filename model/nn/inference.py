@@ -114,7 +114,7 @@ class Reconstructor:
             raise InputError("sparse input contains NaN or infinite values")
         T = self.cfg.window
         steps = steps or self.cfg.steps
-        overlap = T // 6 if overlap is None else int(overlap)
+        overlap = self.cfg.default_overlap() if overlap is None else int(overlap)
         if not 0 <= overlap < T:
             raise OptionError(f"overlap must be in 0..{T - 1} frames, got {overlap}")
         temperature = self.cfg.temperature if temperature is None else temperature

@@ -40,6 +40,7 @@ class ModelConfig:
     mlp_layers: int = 1                    # feature-mapping MLP blocks before the U-shape
     steps: int = 5                         # sampling steps
     temperature: float = 1.0               # sampler noise scale used by default (Reconstructor.run)
+    overlap: int | None = None             # window overlap (frames) used by default; None: window // 6
     scan_path: str = "auto"
     fused: bool = True                     # allow the fused no-grad inference forward (below)
     canonical: bool = False                # inputs/outputs in each window's body-centred frame (body.canonical)
@@ -51,6 +52,10 @@ class ModelConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    def default_overlap(self) -> int:
+        """Frames consecutive windows share at inference unless told: `overlap`, else window // 6."""
+        return self.window // 6 if self.overlap is None else self.overlap
 
 
 def agrol_config(**overrides) -> ModelConfig:

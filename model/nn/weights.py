@@ -104,6 +104,11 @@ def config_from_info(info: dict, path: str | Path = "weights") -> ModelConfig:
         v = raw.get(k, lo)
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
             raise WeightsError(f"must be a number in {lo:g}..{hi:g}, got {str(v)[:40]}", path=path, field=f"config.{k}")
+    ov = raw.get("overlap")
+    window = raw.get("window", ModelConfig.window)
+    if ov is not None and (isinstance(ov, bool) or not isinstance(ov, int) or not 0 <= ov < window):
+        raise WeightsError(f"must be null or an integer in 0..{window - 1} (frames), got {str(ov)[:40]}", path=path,
+                           field="config.overlap")
     if "arch" in raw and raw["arch"] not in ("mmd", "mlp"):
         raise WeightsError(f"must be 'mmd' or 'mlp', got {str(raw['arch'])[:40]!r}", path=path, field="config.arch")
     if "scan_path" in raw and not isinstance(raw["scan_path"], str):

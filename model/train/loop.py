@@ -23,7 +23,8 @@ from tqdm import tqdm
 
 from ..nn.diffusion import Diffusion
 from ..nn.network import ModelConfig, build_denoiser, count_parameters, named_config
-from ..nn.weights import LICENCE_NOTE, save_weights
+from ..errors import WeightsError
+from ..nn.weights import LICENCE_NOTE, config_from_info, save_weights
 from ..body.canonical import model_frame, pose_from_model_frame
 
 Tensor = torch.Tensor
@@ -293,7 +294,10 @@ def main(argv: list[str] | None = None) -> int:
         bad = sorted(set(overrides) - set(EXPORT_SETTINGS))
         if bad:
             ap.error(f"--set with --export takes only the sampling settings {', '.join(EXPORT_SETTINGS)}, got {', '.join(bad)}")
-        path = export_checkpoint(args.out, args.export, getattr(torch, args.export_dtype), overrides)
+        try:
+            path = export_checkpoint(args.out, args.export, getattr(torch, args.export_dtype), overrides)
+        except WeightsError as e:
+            ap.error(str(e))
         print(f"exported {path}")
         return 0
 
@@ -486,7 +490,7 @@ def load_run(run_dir: str | Path) -> Run:
 
 
 # config fields an export may change: how the weights are sampled by default, not what they compute
-EXPORT_SETTINGS = ("steps", "temperature")
+EXPORT_SETTINGS = ("steps", "temperature", "overlap")
 
 
 def export_checkpoint(run_dir: str | Path, target: str | Path, dtype: torch.dtype = torch.float32,
@@ -495,13 +499,14 @@ def export_checkpoint(run_dir: str | Path, target: str | Path, dtype: torch.dtyp
     ``settings`` overrides EXPORT_SETTINGS of the stored config (e.g. a temperature chosen on validation)."""
     from ..corpus.dataset import read_splits
     r = load_run(run_dir)
+    cfg = dataclasses.replace(r.config, **(settings or {}))
+    config_from_info({"config": cfg.to_dict()}, target)  # a setting out of range fails here, not when loaded
     batches = metric_windows(r.args["data"], read_splits("val", r.datasets), r.config.window,
                              r.args.get("val_windows", 128))
     model, choice = pick_final_weights(r.model, r.ema, Diffusion(), batches, r.mean, r.std, "cpu")
     minutes = round(trained_seconds(r.history) / 60, 1)
     meta = {**run_meta(r.args, r.datasets, r.step, minutes, choice, r.history),
             "stored_dtype": str(dtype).replace("torch.", "")}
-    cfg = dataclasses.replace(r.config, **(settings or {}))
     return save_weights(target, model, cfg, r.mean, r.std, meta, dtype=dtype)
 
 

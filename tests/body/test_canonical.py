@@ -111,3 +111,9 @@ def test_the_frame_travels_with_the_weights_file(tmp_path):
     for bad in (1.5, -0.1, "low", True):
         with pytest.raises(WeightsError, match="temperature"):
             config_from_info({"config": {**raw, "temperature": bad}}, q)
+    # and the default window overlap: missing or null = window // 6, else frames in 0..window-1
+    assert config_from_info({"config": raw}, q).default_overlap() == raw["window"] // 6
+    assert config_from_info({"config": {**raw, "overlap": 5}}, q).default_overlap() == 5
+    for bad in (raw["window"], -1, 2.5, "wide", True):
+        with pytest.raises(WeightsError, match="overlap"):
+            config_from_info({"config": {**raw, "overlap": bad}}, q)

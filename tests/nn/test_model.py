@@ -132,6 +132,18 @@ def test_temperature_scales_the_noise_and_zero_is_seed_free():
             rec.run(sparse, temperature=bad)
 
 
+def test_the_weights_own_overlap_is_the_default():
+    # an overlap chosen on validation travels in the config (ModelConfig.overlap); None is window // 6
+    rec = Reconstructor.random(SMALL)
+    assert rec.cfg.overlap is None and rec.cfg.default_overlap() == 16
+    wide = Reconstructor.random({**SMALL, "overlap": 32})
+    assert wide.cfg.default_overlap() == 32
+    sparse = torch.randn(300, 54) * 0.1
+    a = wide.run(sparse, steps=2, seed=3)
+    assert torch.equal(a.local_rot, wide.run(sparse, steps=2, seed=3, overlap=32).local_rot)
+    assert not torch.allclose(a.local_rot, wide.run(sparse, steps=2, seed=3, overlap=16).local_rot, atol=1e-4)
+
+
 def test_windows_blend_without_seams():
     rec = Reconstructor.random(SMALL)
     starts = rec.window_starts(1000, 16)
