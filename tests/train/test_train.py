@@ -203,3 +203,19 @@ def test_gpu_run_script_trains_from_a_compact_kit(tmp_path, samples_dir):
     assert read_info(out / "gpu_weights.safetensors")["meta"]["steps"] == 2
     assert (out / "loss.png").is_file() and "trained 2 steps" in (out / "train.log").read_text()
     assert json.loads((out / "config.json").read_text())["config"]["scan_path"] == "torch"
+
+
+def test_ema_is_the_moving_average_of_every_float_tensor():
+    from model.train.loop import EMA
+    net = torch.nn.Sequential(torch.nn.Linear(3, 2), torch.nn.BatchNorm1d(2))
+    ema = EMA(net, 0.9)
+    start = {k: v.clone() for k, v in net.state_dict().items()}
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(1.0)
+    net.train()(torch.randn(4, 3))  # moves the running stats and the (integer) batch counter
+    ema.update(net)
+    for k, v in net.state_dict().items():
+        want = 0.9 * start[k] + 0.1 * v if v.dtype.is_floating_point else v
+        assert torch.allclose(ema.shadow[k], want, atol=1e-6), k
+    assert ema.shadow["1.num_batches_tracked"].item() == 1
