@@ -21,9 +21,9 @@ import torch
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
+from ..errors import WeightsError
 from ..nn.diffusion import Diffusion
 from ..nn.network import ModelConfig, build_denoiser, count_parameters, named_config
-from ..errors import WeightsError
 from ..nn.weights import LICENCE_NOTE, config_from_info, save_weights
 from ..body.canonical import model_frame, pose_from_model_frame
 
@@ -44,7 +44,7 @@ class EMA:
         self.decay = decay
         self.shadow = {k: v.detach().clone() for k, v in model.state_dict().items()}
         self._float = [k for k, v in self.shadow.items() if v.dtype.is_floating_point]
-        self._other = [k for k in self.shadow if k not in set(self._float)]
+        self._other = [k for k, v in self.shadow.items() if not v.dtype.is_floating_point]
 
     @torch.no_grad()
     def update(self, model: torch.nn.Module) -> None:
