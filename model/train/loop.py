@@ -247,7 +247,8 @@ def data_note(datasets) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default="mmd", help="a name from model.network.CONFIGS")
-    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides, JSON values")
+    ap.add_argument("--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE",
+                    help="config overrides, JSON values (repeatable: --set a=1 --set b=2 sets both)")
     ap.add_argument("--data", default=None, help="dataset cache folder (python -m model.corpus.dataset)")
     ap.add_argument("--datasets", default="bandai2,bandai1", help="comma-separated: bandai2, bandai1 or both")
     ap.add_argument("--out", required=True, help="run folder")

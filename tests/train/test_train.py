@@ -39,9 +39,12 @@ def test_train_resume_export(tmp_path, samples_dir):
     # an export may set how the weights are sampled by default (a temperature chosen on validation) ...
     assert train.main(["--out", str(out), "--export", str(tmp_path / "t0.safetensors"), "--set", "temperature=0.0"]) == 0
     assert Reconstructor(tmp_path / "t0.safetensors", device="cpu").cfg.temperature == 0.0
-    # ... or the window overlap, checked against the window before anything is written
-    assert train.main(["--out", str(out), "--export", str(tmp_path / "o5.safetensors"), "--set", "overlap=5"]) == 0
-    assert Reconstructor(tmp_path / "o5.safetensors", device="cpu").cfg.default_overlap() == 5
+    # ... or the window overlap, checked against the window before anything is written; a repeated --set
+    # adds to the earlier ones (it once replaced them, silently dropping the first setting)
+    assert train.main(["--out", str(out), "--export", str(tmp_path / "o5.safetensors"), "--set", "temperature=0.0",
+                       "--set", "overlap=5"]) == 0
+    cfg5 = Reconstructor(tmp_path / "o5.safetensors", device="cpu").cfg
+    assert (cfg5.default_overlap(), cfg5.temperature) == (5, 0.0)
     with pytest.raises(SystemExit):
         train.main(["--out", str(out), "--export", str(tmp_path / "o_bad.safetensors"), "--set", "overlap=16"])
     assert not (tmp_path / "o_bad.safetensors").exists()
