@@ -12,7 +12,8 @@ are nearly constant): ~51 bytes per cache frame against 744 in the cache (the Ba
 MiB). Translation: 0.1 mm steps, compressed the same way. The Bandai BVH files are 30 fps, so step 2 drops
 only the cache's interpolated frames. Unpacking resamples back to the cache's rate (slerp, linear
 translation) and recomputes pose6d and the tracking input exactly as `dataset.take_arrays` does, so training
-code sees an ordinary cache (index.json, takes/*.npz). The error this costs is measured by `round_trip_error` (tests/corpus/test_compact.py). One .npz, no pickle.
+code sees an ordinary cache (index.json, takes/*.npz). The error this costs is measured by
+`round_trip_error` (tests/corpus/test_compact.py). One .npz, no pickle.
 """
 from __future__ import annotations
 
