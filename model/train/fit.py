@@ -1,11 +1,12 @@
 """Under- or overfitting? Validation MPJPE of a run's checkpoint on fixed training and validation windows.
 
-    python -m model.train.fit RUN_DIR [RUN_DIR ...] [--windows 128] [--threads 2]
+    python -m model.train.fit RUN_DIR [RUN_DIR ...] [--windows 128] [--threads 2] [--per-dataset]
 
 The same metric as the training log's "val MPJPE" (model.train.loop.window_metrics: 5-step sampler, fixed
 noise, root from the head) on 128 fixed windows of each split of the run's datasets, for the raw weights.
 Training windows as good as validation ones mean the model underfits: more steps or capacity help, more
-regularisation does not.
+regularisation does not. With --per-dataset, also each dataset's own windows (Bandai-1 is a small share of
+the frames and can underfit while Bandai-2 does not).
 """
 from __future__ import annotations
 
@@ -18,15 +19,34 @@ from ..nn.diffusion import Diffusion
 from .loop import load_run, metric_windows, window_metrics
 
 
-def fit_report(run_dir: str | Path, windows: int = 128) -> dict:
-    """{"step": n, "train": metrics, "val": metrics} of a run folder's latest checkpoint (raw weights)."""
+def fit_report(run_dir: str | Path, windows: int = 128, per_dataset: bool = False) -> dict:
+    """{"step": n, "train": metrics, "val": metrics} of a run folder's latest checkpoint (raw weights); with
+    per_dataset also {"datasets": {name: {"train": ..., "val": ...}}} for each dataset that has windows."""
     from ..corpus.dataset import read_splits
     r = load_run(run_dir)
-    out: dict = {"run": str(run_dir), "step": r.step}
-    for split in ("train", "val"):
-        batches = metric_windows(r.args["data"], read_splits(split, r.datasets), r.config.window, windows)
-        out[split] = window_metrics(r.model, Diffusion(), batches, r.mean, r.std, "cpu")
+
+    def both(datasets: list[str]) -> dict:
+        res = {}
+        for split in ("train", "val"):
+            batches = metric_windows(r.args["data"], read_splits(split, datasets), r.config.window, windows)
+            res[split] = window_metrics(r.model, Diffusion(), batches, r.mean, r.std, "cpu")
+        return res
+
+    out: dict = {"run": str(run_dir), "step": r.step, **both(r.datasets)}
+    if per_dataset:
+        out["datasets"] = {}
+        for d in r.datasets:
+            try:
+                out["datasets"][d] = both([d])
+            except ValueError:  # no take of this dataset in the run's cache
+                continue
     return out
+
+
+def _line(label: str, r: dict) -> str:
+    return (f"{label}: MPJPE train {r['train']['mpjpe']:.2f} / val {r['val']['mpjpe']:.2f} cm, "
+            f"MPJRE {r['train']['mpjre']:.2f} / {r['val']['mpjre']:.2f} deg, "
+            f"jitter {r['train']['jitter']:.2f} / {r['val']['jitter']:.2f}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -34,14 +54,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("runs", nargs="+", metavar="RUN_DIR")
     ap.add_argument("--windows", type=int, default=128)
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--per-dataset", action="store_true", help="also each dataset's own windows")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     for run in args.runs:
-        r = fit_report(run, args.windows)
-        print(f"{run} (step {r['step']}): MPJPE train {r['train']['mpjpe']:.2f} / val {r['val']['mpjpe']:.2f} cm, "
-              f"MPJRE {r['train']['mpjre']:.2f} / {r['val']['mpjre']:.2f} deg, "
-              f"jitter {r['train']['jitter']:.2f} / {r['val']['jitter']:.2f}")
+        r = fit_report(run, args.windows, args.per_dataset)
+        print(_line(f"{run} (step {r['step']})", r))
+        for d, rd in r.get("datasets", {}).items():
+            print(_line(f"  {d}", rd))
     return 0
 
 

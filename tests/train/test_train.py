@@ -55,6 +55,8 @@ def test_train_resume_export(tmp_path, samples_dir):
     from model.train import fit
     report = fit.fit_report(out, windows=4)  # train vs val windows of the checkpoint
     assert report["step"] == 5 and all(report[s]["mpjpe"] > 0 for s in ("train", "val"))
+    each = fit.fit_report(out, windows=4, per_dataset=True)["datasets"]  # the sample cache: Bandai-2 only
+    assert list(each) == ["bandai2"] and each["bandai2"]["val"]["mpjpe"] == pytest.approx(report["val"]["mpjpe"])
     # a later session without the checkpoint resumes from the committed weights: config, normalisation
     # and step count come from the file, the optimiser restarts
     out2 = tmp_path / "run2"
