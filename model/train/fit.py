@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 from ..nn.diffusion import Diffusion
-from .loop import load_run, metric_windows, window_metrics
+from .loop import dataset_windows, load_run, metric_windows, window_metrics
 
 
 def fit_report(run_dir: str | Path, windows: int = 128, per_dataset: bool = False) -> dict:
@@ -24,22 +24,14 @@ def fit_report(run_dir: str | Path, windows: int = 128, per_dataset: bool = Fals
     per_dataset also {"datasets": {name: {"train": ..., "val": ...}}} for each dataset that has windows."""
     from ..corpus.dataset import read_splits
     r = load_run(run_dir)
-
-    def both(datasets: list[str]) -> dict:
-        res = {}
-        for split in ("train", "val"):
-            batches = metric_windows(r.args["data"], read_splits(split, datasets), r.config.window, windows)
-            res[split] = window_metrics(r.model, Diffusion(), batches, r.mean, r.std, "cpu")
-        return res
-
-    out: dict = {"run": str(run_dir), "step": r.step, **both(r.datasets)}
+    metrics = lambda batches: window_metrics(r.model, Diffusion(), batches, r.mean, r.std, "cpu")  # noqa: E731
+    out: dict = {"run": str(run_dir), "step": r.step}
+    for split in ("train", "val"):
+        out[split] = metrics(metric_windows(r.args["data"], read_splits(split, r.datasets), r.config.window, windows))
     if per_dataset:
-        out["datasets"] = {}
-        for d in r.datasets:
-            try:
-                out["datasets"][d] = both([d])
-            except ValueError:  # no take of this dataset in the run's cache
-                continue
+        each = {s: dataset_windows(r.args["data"], s, r.datasets, r.config.window, windows) for s in ("train", "val")}
+        out["datasets"] = {d: {s: metrics(each[s][d]) for s in each} for d in r.datasets
+                           if all(d in each[s] for s in each)}
     return out
 
 

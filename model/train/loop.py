@@ -342,11 +342,9 @@ def main(argv: list[str] | None = None) -> int:
     val_batches = [val_sampler.sample() for _ in range(8)]
     metric_batches = metric_windows(args.data, read_splits("val", datasets), cfg.window, args.val_windows)
     per_dataset = {}
-    for d in datasets if args.val_per_dataset and len(datasets) > 1 else ():
-        try:
-            per_dataset[d] = metric_windows(args.data, read_splits("val", [d]), cfg.window, args.val_per_dataset)
-        except ValueError as e:  # no validation take of this dataset in the cache
-            print(f"no per-dataset validation for {d}: {e}")
+    if args.val_per_dataset and len(datasets) > 1:
+        per_dataset = dataset_windows(args.data, "val", datasets, cfg.window, args.val_per_dataset,
+                                      note=lambda d, e: print(f"no per-dataset validation for {d}: {e}"))
 
     model = build_denoiser(cfg).to(device)
     print(f"{cfg.arch} ({args.config}): {count_parameters(model) / 1e6:.2f} M parameters on {device}; "
@@ -520,6 +518,21 @@ def metric_windows(data, stems, window: int, n: int) -> list[tuple[Tensor, Tenso
     from ..corpus.dataset import WindowSampler
     mval = WindowSampler(data, stems, window=window, batch=32, seed=7, augment=False)
     return [mval.sample() for _ in range(max(1, n // 32))]
+
+
+def dataset_windows(data, split: str, datasets, window: int, n: int,
+                    note=None) -> dict[str, list[tuple[Tensor, Tensor]]]:
+    """metric_windows of each dataset's own `split`; a dataset with no such take in the cache is left out
+    (and passed to note(name, error) when given)."""
+    from ..corpus.dataset import read_splits
+    out = {}
+    for d in datasets:
+        try:
+            out[d] = metric_windows(data, read_splits(split, [d]), window, n)
+        except ValueError as e:
+            if note:
+                note(d, e)
+    return out
 
 
 RECIPE_KEYS = ("batch", "lr", "schedule", "warmup", "timesteps", "t_spread", "fk_pos", "fk_vel", "fk_hand", "fk_head",
