@@ -50,7 +50,7 @@ import torch
 
 from ..body import features
 from ..nn.ops import scan
-from ..nn.ops import scan_cpu
+from ..nn.ops import cpu_features, scan_cpu
 from ..nn import network
 from ..nn.network import MambaLayer, ModelConfig, build_denoiser, count_parameters, named_config
 from ..paths import PACKAGE_DIR
@@ -109,16 +109,9 @@ def time_fn(fn: Callable[[], Any], device: str = "cpu", warmup: int = 1, repeats
 
 def machine_info(device: str) -> dict[str, Any]:
     """CPU model, cores, torch version and threads, compiled-kernel and CUDA status."""
-    cpu = platform.processor() or platform.machine()
-    flags: list[str] = []
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name") and cpu in ("", platform.machine(), platform.processor()):
-                cpu = line.split(":", 1)[1].strip()
-            if line.startswith("flags"):
-                have = set(line.split(":", 1)[1].split())
-                flags = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile") if f in have]
-                break
+    name, have = cpu_features.cpu_info()
+    cpu = name or platform.processor() or platform.machine()
+    flags = [f for f in cpu_features.REPORTED_FLAGS if f in have]
     info: dict[str, Any] = {
         "cpu": cpu, "cpu_flags": flags, "logical_cores": os.cpu_count(),
         "usable_cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),

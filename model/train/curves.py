@@ -2,9 +2,10 @@
 
     python -m model.train.curves LABEL=RUN_DIR_OR_LOG ... -o docs/time_to_accuracy.png [--json OUT]
 
-Each RUN is a training run folder (its checkpoint's history) or a training log (the "val MPJPE" lines
-`model.train` prints). Prints, per curve, the first minute at which validation MPJPE reached 6, 5 and
-4 cm (None: not within the run).
+Each RUN is a training run folder (its checkpoint's history), a training log (the "val MPJPE" lines
+`model.train` prints) or an earlier `--json` of this tool, whose entry named LABEL keeps its points: a
+figure can be redrawn, with new runs added, on a machine that no longer has the old runs. Prints, per
+curve, the first minute at which validation MPJPE reached 6, 5 and 4 cm (None: not within the run).
 """
 from __future__ import annotations
 
@@ -17,9 +18,15 @@ THRESHOLDS_CM = (6.0, 5.0, 4.0)
 _LINE = re.compile(r"step (\d+) \(([\d.]+) min\): val MPJPE ([\d.]+) cm, MPJRE ([\d.]+) deg, jitter ([\d.]+)")
 
 
-def read_curve(path: str | Path) -> list[dict]:
-    """[{step, minutes, mpjpe, mpjre, jitter}] from a run folder's checkpoint or a training log."""
+def read_curve(path: str | Path, label: str | None = None) -> list[dict]:
+    """[{step, minutes, mpjpe, mpjre, jitter}] from a run folder's checkpoint, a training log or, by its
+    label, an entry of an earlier summary json."""
     p = Path(path).expanduser()
+    if p.suffix == ".json":
+        entry = json.loads(p.read_text()).get(label or "")
+        if not entry or "points" not in entry:
+            raise ValueError(f"{p}: no curve points under the label {label!r} (summaries keep them since session 11)")
+        return entry["points"]
     if p.is_dir():
         from safetensors import safe_open
         with safe_open(str(p / "checkpoint.safetensors"), framework="pt") as f:
@@ -76,13 +83,18 @@ def main(argv: list[str] | None = None) -> int:
     for spec in args.runs:
         label, _, path = spec.rpartition("=")
         label = label or Path(path).name
-        curves[label], sources[label] = read_curve(path), Path(path).expanduser().name
+        try:
+            curves[label] = read_curve(path, label)
+        except ValueError as e:
+            ap.error(str(e))
+        p = Path(path).expanduser()
+        sources[label] = json.loads(p.read_text())[label]["source"] if p.suffix == ".json" else p.name
     summary = {}
     for label, c in curves.items():
         last = c[-1] if c else {}
         summary[label] = {"source": sources[label]}  # the run folder or log under ~/.cache/mmd-runs
         summary[label].update({f"minutes_to_{cm:g}cm": minutes_to(c, cm) for cm in THRESHOLDS_CM})
-        summary[label].update(best_mpjpe=min((x["mpjpe"] for x in c), default=None), last=last)
+        summary[label].update(best_mpjpe=min((x["mpjpe"] for x in c), default=None), last=last, points=c)
         print(f"{label}: " + ", ".join(f"{cm:g} cm at {summary[label][f'minutes_to_{cm:g}cm']} min" for cm in THRESHOLDS_CM)
               + f"; best {summary[label]['best_mpjpe']} cm; last {last.get('mpjpe')} cm at {last.get('minutes', 0):.0f} min, step {last.get('step')}")
     print(f"wrote {plot(curves, args.out)}")

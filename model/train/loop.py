@@ -23,6 +23,7 @@ from tqdm import tqdm
 
 from ..errors import WeightsError
 from ..nn.diffusion import Diffusion
+from ..nn.ops.cpu_features import bf16_fallback_note
 from ..nn.network import ModelConfig, build_denoiser, count_parameters, named_config
 from ..nn.weights import LICENCE_NOTE, config_from_info, save_weights
 from ..body.canonical import model_frame, pose_from_model_frame
@@ -314,6 +315,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
+    if args.bf16 and (note := bf16_fallback_note(str(device))):
+        print(note)  # a CPU without bf16 hardware: autocast would slow every matmul by an order of magnitude
+        args.bf16 = False
     datasets = [d.strip() for d in args.datasets.split(",") if d.strip()]
     try:
         shares = {k: float(v) for k, _, v in (kv.partition("=") for kv in args.share)}

@@ -120,3 +120,12 @@ def test_train_cli_times_model_train_steps(tmp_path: Path, samples_dir: Path) ->
     assert row["s_per_step"] == row["rounds"][0]["marginal_s_per_step"]
     with pytest.raises(ValueError, match="two step counts"):
         train_cli.measure(["mmd_tiny"], str(cache), 3, 3, threads=1, rounds=1)
+
+
+def test_bf16_ratio_times_both_training_paths() -> None:
+    """model.bench.bf16_ratio: one step of each path and each matmul, timed side by side in one process."""
+    from model.bench import bf16_ratio
+    res = bf16_ratio.measure("mmd_tiny", rounds=1, matmul_seconds=0.01)
+    assert all(_positive(res["step_s"][k]) and _positive(res["matmul256_gflops"][k]) for k in ("fp32", "bf16"))
+    assert res["step_ratio_bf16_over_fp32"] == pytest.approx(res["step_s"]["bf16"] / res["step_s"]["fp32"])
+    assert isinstance(res["native_bf16_matmul"], bool)

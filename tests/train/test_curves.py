@@ -1,6 +1,8 @@
 """model.train.curves: time-to-accuracy from training logs."""
 import json
 
+import pytest
+
 from model.train import curves
 
 
@@ -17,3 +19,10 @@ def test_minutes_to_each_threshold_from_a_log(tmp_path):
     s = json.loads((tmp_path / "s.json").read_text())["A run"]
     assert s["source"] == "run.log" and s["minutes_to_5cm"] == 12.0 and s["best_mpjpe"] == 4.9
     assert out.read_bytes()[:4] == b"\x89PNG"
+    # the summary keeps the points: the figure can be redrawn from it alone, the source still named
+    again = tmp_path / "again.json"
+    assert curves.main([f"A run={tmp_path / 's.json'}", "-o", str(tmp_path / "b.png"), "--json", str(again)]) == 0
+    a = json.loads(again.read_text())["A run"]
+    assert a["points"] == c and a["source"] == "run.log" and a["minutes_to_6cm"] == 8.5
+    with pytest.raises(SystemExit):  # a label the summary does not have: one usage error
+        curves.main([f"Other={tmp_path / 's.json'}", "-o", str(tmp_path / "c.png")])

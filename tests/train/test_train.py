@@ -13,7 +13,7 @@ from model.nn.weights import read_info
 
 
 @pytest.mark.slow
-def test_train_resume_export(tmp_path, samples_dir):
+def test_train_resume_export(tmp_path, samples_dir, monkeypatch, capsys):
     cache = tmp_path / "cache"
     dataset.build_cache(sorted(samples_dir.glob("*.bvh")), cache, progress=False)
     out = tmp_path / "run"
@@ -81,6 +81,13 @@ def test_train_resume_export(tmp_path, samples_dir):
     assert read_info(out3 / "final.safetensors")["meta"]["steps"] == 3
     rec3 = Reconstructor(out3 / "final.safetensors", device="cpu")
     assert rec3.cfg.canonical and torch.isfinite(rec3.run(torch.zeros(20, 54), steps=2).local_rot).all()
+    # --bf16 on a CPU without bf16 hardware trains in float32 and says so (autocast there is ~20x slower);
+    # the recipe records what ran
+    monkeypatch.setattr(train, "bf16_fallback_note", lambda device: "--bf16: no bf16 hardware here; float32")
+    capsys.readouterr()
+    assert train.main(canon + ["--steps", "4", "--bf16"]) == 0
+    assert "no bf16 hardware here" in capsys.readouterr().out
+    assert read_info(out3 / "final.safetensors")["meta"]["segments"][-1]["recipe"]["bf16"] is False
 
 
 def test_segments_of_an_older_history_start_with_the_unrecorded_steps():
