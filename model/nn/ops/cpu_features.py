@@ -1,7 +1,7 @@
 """What this CPU can do fast: its feature flags, and whether bf16 matmuls run natively.
 
-Why: bf16 autocast is a win only where the CPU multiplies bf16 in hardware (AVX512-BF16 or AMX on
-Intel Xeon Scalable 3rd/4th gen and later, AMD Zen 4 and later). Elsewhere oneDNN/ATen emulate it, and the
+Why: bf16 autocast is a win only where the CPU multiplies bf16 in hardware (AVX512-BF16 or AMX: Intel
+Cooper Lake and Sapphire Rapids Xeons and later, AMD Zen 4 and later). Elsewhere it is emulated, and the
 training step is an order of magnitude slower than in float32 (session 11, an AMD EPYC with AVX2 only, one
 thread beside two training processes, `python -m model.bench.bf16_ratio`: an `mmd_mid` step 56.1 s under
 bf16 autocast against 6.7 s in float32 (8.3x), a 256^3 matmul 0.75 against 36.9 GFLOP/s). `model.train --bf16`
