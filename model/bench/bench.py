@@ -438,17 +438,21 @@ def cuda_graph_latency(cfg: ModelConfig, steps: int, repeats: int, dtype: str) -
 
 # ---------------------------------------------------------------------------------------------- train
 
+TRAIN_PATHS = {"fp32": (False, True), "bf16": (True, True), "bf16_unfused": (True, False)}  # (bf16, fused)
+
+
 def bench_train(configs: list[tuple[str, ModelConfig]], batch: int, repeats: int, warmup: int = 2,
-                device: str = "cpu") -> list[dict[str, Any]]:
+                device: str = "cpu", paths: tuple[str, ...] = tuple(TRAIN_PATHS)) -> list[dict[str, Any]]:
     """Seconds per optimiser step of ``model.train``'s own step (train_step: sampler timesteps, FK losses,
     AdamW, clipping) at ``batch`` windows, interleaved step by step so every path sees the same machine
     load: fp32 and bf16 autocast (what model.train runs: the fused training scan on the CPU), and bf16
     with the fused kernels off (network.fused_kernels: the unfused step, dt_proj / softplus / gate as torch
-    ops around the compiled scan); plus how far one bf16 step's gradient is from fp32's."""
+    ops around the compiled scan); plus how far one bf16 step's gradient is from fp32's. ``paths``: a subset
+    that keeps fp32 and bf16 (the unfused path is left out where bf16 itself is slow, bench.bf16_ratio)."""
     from ..nn.diffusion import Diffusion
     from ..train.loop import fk_loss, make_optimizer, train_step
 
-    paths = {"fp32": (False, True), "bf16": (True, True), "bf16_unfused": (True, False)}  # (bf16, fused)
+    paths = {p: TRAIN_PATHS[p] for p in paths}
     rows = []
     for name, cfg in configs:
         g = torch.Generator().manual_seed(0)
@@ -486,11 +490,14 @@ def bench_train(configs: list[tuple[str, ModelConfig]], batch: int, repeats: int
             loss.backward()
             grad[path] = (float(loss.detach()), torch.cat([p.grad.flatten().float() for p in model.parameters()]))
         cos = float(torch.nn.functional.cosine_similarity(grad["fp32"][1], grad["bf16"][1], dim=0))
-        fp, bf, un = (statistics.median(walls[p]) for p in paths)
-        rows.append({"config": name, "batch": batch, "repeats": repeats, "fp32_s_per_step": fp,
-                     "bf16_s_per_step": bf, "bf16_unfused_s_per_step": un, "speedup_bf16": fp / bf,
-                     "speedup_fused": un / bf, "grad_cosine_bf16_vs_fp32": cos,
-                     "loss_fp32": grad["fp32"][0], "loss_bf16": grad["bf16"][0]})
+        s_per_step = {p: statistics.median(walls[p]) for p in paths}
+        fp, bf = s_per_step["fp32"], s_per_step["bf16"]
+        row = {"config": name, "batch": batch, "repeats": repeats, "fp32_s_per_step": fp, "bf16_s_per_step": bf,
+               "speedup_bf16": fp / bf, "grad_cosine_bf16_vs_fp32": cos,
+               "loss_fp32": grad["fp32"][0], "loss_bf16": grad["bf16"][0]}
+        if "bf16_unfused" in s_per_step:
+            row.update(bf16_unfused_s_per_step=s_per_step["bf16_unfused"], speedup_fused=s_per_step["bf16_unfused"] / bf)
+        rows.append(row)
     return rows
 
 

@@ -4,43 +4,31 @@
 
 Why: `model.train --bf16` trains in float32 on a CPU without bf16 matmul hardware
 (`nn.ops.cpu_features`); this measures what that decision is worth here. One process, the two paths
-alternating (batch 32, the window frame, the FK losses), the first round dropped as warm-up.
+alternating step by step (`bench.bench_train` without its unfused path: batch 32, the window frame, the FK
+losses), the first round dropped as warm-up.
 """
 from __future__ import annotations
 
 import argparse
 import json
-import statistics
-import time
 
 import torch
 
-from ..nn.diffusion import Diffusion
-from ..nn.network import build_denoiser, named_config
+from ..nn.network import named_config
 from ..nn.ops import cpu_features
-from ..train.loop import fk_loss, make_optimizer, train_step
+from .bench import bench_train
 
 
 def measure(config: str, rounds: int, matmul_seconds: float = 1.0) -> dict:
-    cfg = named_config(config, canonical=True)
-    torch.manual_seed(0)
-    model = build_denoiser(cfg)
-    opt = make_optimizer(model, 1e-4)
-    gen = torch.Generator().manual_seed(0)
-    x0, sparse = torch.randn(32, cfg.window, 132), torch.randn(32, cfg.window, 54)
-    aux = fk_loss(torch.zeros(132), torch.ones(132), 1.0, 0.1)
-    times: dict[str, list[float]] = {"fp32": [], "bf16": []}
-    for r in range(rounds + 1):
-        for path in times:
-            t0 = time.perf_counter()
-            train_step(model, opt, Diffusion(), x0, sparse, gen, aux=aux, bf16=path == "bf16")
-            if r:
-                times[path].append(time.perf_counter() - t0)
-    step = {k: statistics.median(v) for k, v in times.items()}
+    """bench_train's fp32 and bf16 paths for one config (one warm-up round), and one matmul in each dtype."""
+    row = bench_train([(config, named_config(config, canonical=True))], batch=32, repeats=rounds, warmup=1,
+                      paths=("fp32", "bf16"))[0]
+    step = {"fp32": row["fp32_s_per_step"], "bf16": row["bf16_s_per_step"]}
     mm = {k: cpu_features.matmul_gflops(d, seconds=matmul_seconds) for k, d in (("fp32", torch.float32), ("bf16", torch.bfloat16))}
     return {"cpu": cpu_features.cpu_info()[0], "native_bf16_matmul": cpu_features.native_bf16_matmul(),
             "config": config, "threads": torch.get_num_threads(), "step_s": step,
-            "step_ratio_bf16_over_fp32": step["bf16"] / step["fp32"], "matmul256_gflops": mm}
+            "step_ratio_bf16_over_fp32": step["bf16"] / step["fp32"], "matmul256_gflops": mm,
+            "grad_cosine_bf16_vs_fp32": row["grad_cosine_bf16_vs_fp32"]}
 
 
 def main(argv: list[str] | None = None) -> int:
