@@ -2,10 +2,10 @@
 
 Why: bf16 autocast is a win only where the CPU multiplies bf16 in hardware (AVX512-BF16 or AMX: Intel
 Cooper Lake and Sapphire Rapids Xeons and later, AMD Zen 4 and later). Elsewhere it is emulated, and the
-training step is an order of magnitude slower than in float32 (session 11, an AMD EPYC with AVX2 only, one
-thread beside two training processes, `python -m model.bench.bf16_ratio`: an `mmd_mid` step 56.1 s under
-bf16 autocast against 6.7 s in float32 (8.3x), a 256^3 matmul 0.75 against 36.9 GFLOP/s). `model.train --bf16`
-asks this module before turning autocast on.
+training step is nearly an order of magnitude slower than in float32 (session 11, an AMD EPYC with AVX2
+only, one thread, `python -m model.bench.bf16_ratio`: an `mmd_mid` step 31.2 s under bf16 autocast against
+3.97 s in float32 (7.9x), a 256^3 matmul 1.27 against 65.0 GFLOP/s). `model.train --bf16` asks this module
+before turning autocast on.
 """
 from __future__ import annotations
 
