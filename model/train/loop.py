@@ -24,7 +24,7 @@ from tqdm import tqdm
 from ..errors import WeightsError
 from ..nn.diffusion import Diffusion
 from ..nn.ops.cpu_features import bf16_fallback_note
-from ..nn.network import ModelConfig, build_denoiser, count_parameters, named_config
+from ..nn.network import CONFIGS, ModelConfig, build_denoiser, count_parameters, named_config
 from ..nn.weights import LICENCE_NOTE, config_from_info, save_weights
 from ..body.canonical import model_frame, pose_from_model_frame
 
@@ -76,6 +76,18 @@ def save_checkpoint(path: Path, model, ema: EMA, opt: torch.optim.Optimizer, ste
     tmp = path.with_suffix(".tmp")
     save_file(tensors, str(tmp), metadata=meta)
     tmp.replace(path)
+
+
+def checkpoint_config(path: Path) -> ModelConfig:
+    """The network config a checkpoint was saved with (its metadata), without loading its tensors."""
+    from safetensors import safe_open
+    with safe_open(str(path), framework="pt") as f:
+        return ModelConfig.from_dict(json.loads(f.metadata()["config"]))
+
+
+def cfg_name(cfg: ModelConfig) -> str:
+    """The name in CONFIGS that builds exactly this network, else its arch (mmd, agrol): for logs and recipes."""
+    return next((n for n in CONFIGS if named_config(n) == cfg), cfg.arch)
 
 
 def load_checkpoint(path: Path, model, ema: EMA, opt: torch.optim.Optimizer):
@@ -247,7 +259,8 @@ def data_note(datasets) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--config", default="mmd", help="a name from model.network.CONFIGS")
+    ap.add_argument("--config", default=None,
+                    help="a name from model.network.CONFIGS (default mmd); a resumed run keeps its checkpoint's config")
     ap.add_argument("--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE",
                     help="config overrides, JSON values (repeatable: --set a=1 --set b=2 sets both)")
     ap.add_argument("--data", default=None, help="dataset cache folder (python -m model.corpus.dataset)")
@@ -327,12 +340,21 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / "checkpoint.safetensors"
     init = None
-    if args.init and not ckpt_path.exists():
+    if ckpt_path.exists():  # resume: the network is the checkpoint's, however the run was started
+        cfg = checkpoint_config(ckpt_path)
+        if args.config is not None or overrides:
+            asked = (named_config(args.config, **overrides) if args.config
+                     else ModelConfig.from_dict({**cfg.to_dict(), **overrides}))
+            if asked != cfg:
+                ap.error(f"{ckpt_path} holds a different network than --config/--set ask for; a resume keeps its "
+                         f"checkpoint's config: drop --config/--set, or train into a new --out")
+    elif args.init:
         from ..nn.weights import load_weights
         init = load_weights(args.init)
         cfg = init.config
     else:
-        cfg = named_config(args.config, **overrides)
+        cfg = named_config(args.config or "mmd", **overrides)
+    args.config = args.config or cfg_name(cfg)
     (out / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "args": vars(args)}, indent=2))
 
     torch.manual_seed(args.seed)

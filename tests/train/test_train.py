@@ -72,6 +72,17 @@ def test_train_resume_export(tmp_path, samples_dir, monkeypatch, capsys):
             train.main(more + ["--steps", "8", "--share", *bad])
     assert meta["steps"] == 7 and meta["init"] == str(out / "final.safetensors") and meta["cpu_hours"] >= 0
     assert read_info(out2 / "final.safetensors")["config"] == read_info(out / "final.safetensors")["config"]
+    # resuming a run begun with --init keeps the checkpoint's network (it once rebuilt the default `mmd`
+    # config and failed loading the checkpoint); asking for another network is one clear error, nothing written
+    assert train.main(more + ["--steps", "8"]) == 0
+    meta8 = read_info(out2 / "final.safetensors")["meta"]
+    assert meta8["steps"] == 8 and meta8["segments"][-1]["recipe"]["config"] == "mmd_tiny"
+    before = (out2 / "config.json").read_text()
+    for other in (["--config", "mmd"], ["--set", "latent=32"]):
+        with pytest.raises(SystemExit):
+            train.main(more + ["--steps", "9", *other])
+    assert (out2 / "config.json").read_text() == before
+    assert train.main(more + ["--steps", "9", "--config", "mmd_tiny"]) == 0  # the same network, named: fine
     # a model in the window frame trains, resumes and runs the same way; the frame is in its file
     out3 = tmp_path / "run3"
     canon = ["--config", "mmd_tiny", "--set", "canonical=true", "--data", str(cache), "--out", str(out3),
