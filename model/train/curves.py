@@ -28,9 +28,8 @@ def read_curve(path: str | Path, label: str | None = None) -> list[dict]:
             raise ValueError(f"{p}: no curve points under the label {label!r} (summaries keep them since session 11)")
         return entry["points"]
     if p.is_dir():
-        from safetensors import safe_open
-        with safe_open(str(p / "checkpoint.safetensors"), framework="pt") as f:
-            history = json.loads(f.metadata()["history"])
+        from .loop import checkpoint_meta
+        history = json.loads(checkpoint_meta(p / "checkpoint.safetensors")["history"])
         return [{"step": h["step"], "minutes": h["time"] / 60, "mpjpe": h["val_mpjpe"], "mpjre": h["val_mpjre"],
                  "jitter": h["val_jitter"]} for h in history if "val_mpjpe" in h]
     text = p.read_text(errors="replace").replace("\r", "\n")

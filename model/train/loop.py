@@ -78,11 +78,16 @@ def save_checkpoint(path: Path, model, ema: EMA, opt: torch.optim.Optimizer, ste
     tmp.replace(path)
 
 
-def checkpoint_config(path: Path) -> ModelConfig:
-    """The network config a checkpoint was saved with (its metadata), without loading its tensors."""
+def checkpoint_meta(path: str | Path) -> dict[str, str]:
+    """A checkpoint's metadata (step, config, history, opt_step as JSON strings), without loading its tensors."""
     from safetensors import safe_open
     with safe_open(str(path), framework="pt") as f:
-        return ModelConfig.from_dict(json.loads(f.metadata()["config"]))
+        return f.metadata()
+
+
+def checkpoint_config(path: str | Path) -> ModelConfig:
+    """The network config a checkpoint was saved with: what a resume, an export and model.train.fit build."""
+    return ModelConfig.from_dict(json.loads(checkpoint_meta(path)["config"]))
 
 
 def cfg_name(cfg: ModelConfig) -> str:
@@ -91,9 +96,7 @@ def cfg_name(cfg: ModelConfig) -> str:
 
 
 def load_checkpoint(path: Path, model, ema: EMA, opt: torch.optim.Optimizer):
-    from safetensors import safe_open
-    with safe_open(str(path), framework="pt") as f:
-        meta = f.metadata()
+    meta = checkpoint_meta(path)
     t = load_file(str(path))
     model.load_state_dict({k[6:]: v for k, v in t.items() if k.startswith("model.")})
     ema.shadow = {k[4:]: v for k, v in t.items() if k.startswith("ema.")}
@@ -507,8 +510,8 @@ class Run:
 
 def load_run(run_dir: str | Path) -> Run:
     run_dir = Path(run_dir).expanduser()
-    info = json.loads((run_dir / "config.json").read_text())
-    cfg = ModelConfig.from_dict(info["config"])
+    info = json.loads((run_dir / "config.json").read_text())  # the last segment's args
+    cfg = checkpoint_config(run_dir / "checkpoint.safetensors")  # the network itself: the checkpoint's own
     model = build_denoiser(cfg)
     ema = EMA(model, 0.0)
     step, mean, std, history = load_checkpoint(run_dir / "checkpoint.safetensors", model, ema,
