@@ -20,6 +20,8 @@ Sections (``--only`` / ``--skip`` pick them):
   (counted, see ``count_flops``) and the fraction of the limit the throughput runs reach.
 - (the end-to-end Blender stage, recording -> keyed armature, lives with the add-on:
   ``python -m mmd_blender.dev.bench_blender``; ``python build.py bench`` runs both)
+- ``train``: seconds per training step of model.train's own step, fused kernels against the unfused
+  step, in fp32, and in bf16 autocast where the CPU has bf16 hardware (``default_train_paths``).
 - ``memory``: peak RSS of a fresh process reconstructing a 1-hour recording (216,000 frames). Without
   ``--hour`` it uses a tiny model and 1 sampling step (the recording-sized buffers dominate; takes
   seconds); ``--hour`` uses the default config at ``--steps`` (minutes on a CPU).
@@ -438,20 +440,37 @@ def cuda_graph_latency(cfg: ModelConfig, steps: int, repeats: int, dtype: str) -
 
 # ---------------------------------------------------------------------------------------------- train
 
-TRAIN_PATHS = {"fp32": (False, True), "bf16": (True, True), "bf16_unfused": (True, False)}  # (bf16, fused)
+TRAIN_PATHS = {"fp32": (False, True), "fp32_unfused": (False, False),   # path: (bf16, fused)
+               "bf16": (True, True), "bf16_unfused": (True, False)}
+BF16_TRAIN_PATHS = ("fp32", "bf16", "bf16_unfused")
+FP32_TRAIN_PATHS = ("fp32", "fp32_unfused")
+
+
+def default_train_paths(device: str, native_bf16: bool) -> tuple[str, ...]:
+    """The paths worth timing here: fp32, and what model.train runs against its unfused step.
+
+    Where the CPU has no bf16 hardware, model.train trains in fp32 (cpu_features) and bf16 autocast is
+    emulated, ~8x slower (session 13, an AMD EPYC: the section had not finished after 10 minutes), so the
+    fused fp32 step is timed against the unfused fp32 step instead.
+    """
+    return BF16_TRAIN_PATHS if device.startswith("cuda") or native_bf16 else FP32_TRAIN_PATHS
 
 
 def bench_train(configs: list[tuple[str, ModelConfig]], batch: int, repeats: int, warmup: int = 2,
-                device: str = "cpu", paths: tuple[str, ...] = tuple(TRAIN_PATHS)) -> list[dict[str, Any]]:
+                device: str = "cpu", paths: tuple[str, ...] | None = None) -> list[dict[str, Any]]:
     """Seconds per optimiser step of ``model.train``'s own step (train_step: sampler timesteps, FK losses,
     AdamW, clipping) at ``batch`` windows, interleaved step by step so every path sees the same machine
-    load: fp32 and bf16 autocast (what model.train runs: the fused training scan on the CPU), and bf16
-    with the fused kernels off (network.fused_kernels: the unfused step, dt_proj / softplus / gate as torch
-    ops around the compiled scan); plus how far one bf16 step's gradient is from fp32's. ``paths``: a subset
-    that keeps fp32 and bf16 (the unfused path is left out where bf16 itself is slow, bench.bf16_ratio)."""
+    load. ``paths`` (keys of TRAIN_PATHS, fp32 always among them; default: default_train_paths): fp32 and
+    bf16 autocast with the fused training kernels (what model.train runs on the CPU), and either dtype with
+    the fused kernels off (network.fused_kernels: dt_proj / softplus / gate as torch ops around the
+    compiled scan); with bf16, also how far one bf16 step's gradient is from fp32's."""
     from ..nn.diffusion import Diffusion
     from ..train.loop import fk_loss, make_optimizer, train_step
 
+    if paths is None:
+        paths = default_train_paths(device, cpu_features.native_bf16_matmul())
+    if "fp32" not in paths:
+        raise ValueError(f"bench_train times every path against fp32: got {paths}")
     paths = {p: TRAIN_PATHS[p] for p in paths}
     rows = []
     for name, cfg in configs:
@@ -479,26 +498,36 @@ def bench_train(configs: list[tuple[str, ModelConfig]], batch: int, repeats: int
                     synchronize(device)
                 if i >= warmup:
                     walls[path].append(time.perf_counter() - t0)
-        grad = {}
-        for path in ("fp32", "bf16"):  # one gradient of identical weights and noise under each path
-            torch.manual_seed(0)
-            model = build_denoiser(cfg).to(device).train()
-            ctx = torch.autocast(device.split(":")[0], dtype=torch.bfloat16) if path == "bf16" else contextlib.nullcontext()
-            with ctx:
-                loss = diffusion.training_loss(model, x0, sparse, generator=torch.Generator().manual_seed(7),
-                                               timesteps="sampler", aux=aux)
-            loss.backward()
-            grad[path] = (float(loss.detach()), torch.cat([p.grad.flatten().float() for p in model.parameters()]))
-        cos = float(torch.nn.functional.cosine_similarity(grad["fp32"][1], grad["bf16"][1], dim=0))
         s_per_step = {p: statistics.median(walls[p]) for p in paths}
-        fp, bf = s_per_step["fp32"], s_per_step["bf16"]
-        row = {"config": name, "batch": batch, "repeats": repeats, "fp32_s_per_step": fp, "bf16_s_per_step": bf,
-               "speedup_bf16": fp / bf, "grad_cosine_bf16_vs_fp32": cos,
-               "loss_fp32": grad["fp32"][0], "loss_bf16": grad["bf16"][0]}
-        if "bf16_unfused" in s_per_step:
-            row.update(bf16_unfused_s_per_step=s_per_step["bf16_unfused"], speedup_fused=s_per_step["bf16_unfused"] / bf)
+        fp = s_per_step["fp32"]
+        row = {"config": name, "batch": batch, "repeats": repeats, "fp32_s_per_step": fp}
+        if "fp32_unfused" in s_per_step:
+            row.update(fp32_unfused_s_per_step=s_per_step["fp32_unfused"], speedup_fused_fp32=s_per_step["fp32_unfused"] / fp)
+        if "bf16" in s_per_step:
+            bf = s_per_step["bf16"]
+            row.update(bf16_s_per_step=bf, speedup_bf16=fp / bf, **_bf16_gradient_check(cfg, diffusion, x0, sparse, aux, device))
+            if "bf16_unfused" in s_per_step:
+                row.update(bf16_unfused_s_per_step=s_per_step["bf16_unfused"], speedup_fused=s_per_step["bf16_unfused"] / bf)
+        else:
+            row["bf16_note"] = "not timed: no bf16 hardware, model.train trains in fp32 here"
         rows.append(row)
     return rows
+
+
+def _bf16_gradient_check(cfg: ModelConfig, diffusion, x0: torch.Tensor, sparse: torch.Tensor, aux, device: str) -> dict[str, float]:
+    """One loss + gradient of identical weights and noise in fp32 and under bf16 autocast: their cosine."""
+    grad = {}
+    for path in ("fp32", "bf16"):
+        torch.manual_seed(0)
+        model = build_denoiser(cfg).to(device).train()
+        ctx = torch.autocast(device.split(":")[0], dtype=torch.bfloat16) if path == "bf16" else contextlib.nullcontext()
+        with ctx:
+            loss = diffusion.training_loss(model, x0, sparse, generator=torch.Generator().manual_seed(7),
+                                           timesteps="sampler", aux=aux)
+        loss.backward()
+        grad[path] = (float(loss.detach()), torch.cat([p.grad.flatten().float() for p in model.parameters()]))
+    cos = float(torch.nn.functional.cosine_similarity(grad["fp32"][1], grad["bf16"][1], dim=0))
+    return {"grad_cosine_bf16_vs_fp32": cos, "loss_fp32": grad["fp32"][0], "loss_bf16": grad["bf16"][0]}
 
 
 # ---------------------------------------------------------------------------------- subprocess workers
@@ -808,14 +837,19 @@ def main(argv: list[str] | None = None) -> int:
     lap("train")
     if "train" in sections:
         train_cfgs = [("mmd_small", second[1] if quick else named_config("mmd_small")), (main_name, main_cfg)]
+        # quick: every path on tiny shapes (the harness); else the paths worth timing on this machine
+        train_paths = tuple(TRAIN_PATHS) if quick else default_train_paths(device, cpu_features.native_bf16_matmul())
         results["train"] = bench_train(train_cfgs, batch=2 if quick else 32, repeats=1 if quick else max(3, repeats),
-                                       warmup=1 if quick else 2, device=device)
-        print("\n== train (s per optimiser step, model.train's step, interleaved fp32 / bf16 autocast / bf16 "
-              "without the fused kernels)\n"
+                                       warmup=1 if quick else 2, device=device, paths=train_paths)
+        print(f"\n== train (s per optimiser step, model.train's step, interleaved: {', '.join(train_paths)}; "
+              "fused x: the unfused step over the fused one)\n"
               + table(results["train"], [("config", "config", "s"), ("batch", "batch", "d"),
-                                         ("fp32_s_per_step", "fp32 s", ".3f"), ("bf16_s_per_step", "bf16 s", ".3f"),
-                                         ("bf16_unfused_s_per_step", "unfused s", ".3f"),
-                                         ("speedup_bf16", "bf16 x", ".2f"), ("speedup_fused", "fused x", ".2f"),
+                                         ("fp32_s_per_step", "fp32 s", ".3f"),
+                                         ("fp32_unfused_s_per_step", "fp32 unfused s", ".3f"),
+                                         ("speedup_fused_fp32", "fp32 fused x", ".2f"),
+                                         ("bf16_s_per_step", "bf16 s", ".3f"),
+                                         ("bf16_unfused_s_per_step", "bf16 unfused s", ".3f"),
+                                         ("speedup_bf16", "bf16 x", ".2f"), ("speedup_fused", "bf16 fused x", ".2f"),
                                          ("grad_cosine_bf16_vs_fp32", "grad cos", ".4f")]), flush=True)
     lap("memory")
     if "memory" in sections:

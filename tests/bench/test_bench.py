@@ -60,6 +60,7 @@ def test_quick_bench_writes_every_section(tmp_path: Path) -> None:
     for t in train_rows:
         assert _positive(t["fp32_s_per_step"]) and _positive(t["bf16_s_per_step"]) and _positive(t["speedup_bf16"])
         assert _positive(t["bf16_unfused_s_per_step"]) and _positive(t["speedup_fused"])
+        assert _positive(t["fp32_unfused_s_per_step"]) and _positive(t["speedup_fused_fp32"])
         assert 0.9 < t["grad_cosine_bf16_vs_fp32"] <= 1.0001  # bf16 rounding, same direction
     mem = r["memory"]
     assert mem["status"] == "ok", mem
@@ -129,3 +130,20 @@ def test_bf16_ratio_times_both_training_paths() -> None:
     assert all(_positive(res["step_s"][k]) and _positive(res["matmul256_gflops"][k]) for k in ("fp32", "bf16"))
     assert res["step_ratio_bf16_over_fp32"] == pytest.approx(res["step_s"]["bf16"] / res["step_s"]["fp32"])
     assert isinstance(res["native_bf16_matmul"], bool)
+
+
+def test_train_section_skips_emulated_bf16() -> None:
+    """Without bf16 hardware the train section times fused against unfused fp32 (what model.train runs),
+    not the emulated bf16 path; with it (or on CUDA), bf16 against fp32 as before."""
+    from model.bench import bench
+    from model.nn.network import named_config
+    assert bench.default_train_paths("cpu", native_bf16=False) == ("fp32", "fp32_unfused")
+    assert "bf16" in bench.default_train_paths("cpu", native_bf16=True)
+    assert "bf16" in bench.default_train_paths("cuda", native_bf16=False)
+    row, = bench.bench_train([("mmd_tiny", named_config("mmd_tiny"))], batch=2, repeats=1, warmup=0,
+                             paths=("fp32", "fp32_unfused"))
+    assert _positive(row["fp32_s_per_step"]) and _positive(row["fp32_unfused_s_per_step"])
+    assert row["speedup_fused_fp32"] == pytest.approx(row["fp32_unfused_s_per_step"] / row["fp32_s_per_step"])
+    assert "bf16_s_per_step" not in row and "bf16" in row["bf16_note"]
+    with pytest.raises(ValueError, match="against fp32"):
+        bench.bench_train([("mmd_tiny", named_config("mmd_tiny"))], batch=2, repeats=1, paths=("bf16",))
