@@ -446,14 +446,15 @@ BF16_TRAIN_PATHS = ("fp32", "bf16", "bf16_unfused")
 FP32_TRAIN_PATHS = ("fp32", "fp32_unfused")
 
 
-def default_train_paths(device: str, native_bf16: bool) -> tuple[str, ...]:
+def default_train_paths(device: str, native_bf16: bool | None = None) -> tuple[str, ...]:
     """The paths worth timing here: fp32, and what model.train runs against its unfused step.
 
-    Where the CPU has no bf16 hardware, model.train trains in fp32 (cpu_features) and bf16 autocast is
-    emulated, ~8x slower (session 13, an AMD EPYC: the section had not finished after 10 minutes), so the
-    fused fp32 step is timed against the unfused fp32 step instead.
+    Where `model.train --bf16` falls back to fp32 (cpu_features.bf16_fallback_note: a CPU without bf16
+    hardware, where autocast is emulated, ~8x slower; session 13, an AMD EPYC: the section had not finished
+    after 10 minutes), the fused fp32 step is timed against the unfused fp32 step instead.
+    `native_bf16`: None asks the CPU (tests pass it).
     """
-    return BF16_TRAIN_PATHS if device.startswith("cuda") or native_bf16 else FP32_TRAIN_PATHS
+    return FP32_TRAIN_PATHS if cpu_features.bf16_fallback_note(device, native_bf16) else BF16_TRAIN_PATHS
 
 
 def bench_train(configs: list[tuple[str, ModelConfig]], batch: int, repeats: int, warmup: int = 2,
@@ -468,7 +469,7 @@ def bench_train(configs: list[tuple[str, ModelConfig]], batch: int, repeats: int
     from ..train.loop import fk_loss, make_optimizer, train_step
 
     if paths is None:
-        paths = default_train_paths(device, cpu_features.native_bf16_matmul())
+        paths = default_train_paths(device)
     if "fp32" not in paths:
         raise ValueError(f"bench_train times every path against fp32: got {paths}")
     paths = {p: TRAIN_PATHS[p] for p in paths}
@@ -838,7 +839,7 @@ def main(argv: list[str] | None = None) -> int:
     if "train" in sections:
         train_cfgs = [("mmd_small", second[1] if quick else named_config("mmd_small")), (main_name, main_cfg)]
         # quick: every path on tiny shapes (the harness); else the paths worth timing on this machine
-        train_paths = tuple(TRAIN_PATHS) if quick else default_train_paths(device, cpu_features.native_bf16_matmul())
+        train_paths = tuple(TRAIN_PATHS) if quick else default_train_paths(device)
         results["train"] = bench_train(train_cfgs, batch=2 if quick else 32, repeats=1 if quick else max(3, repeats),
                                        warmup=1 if quick else 2, device=device, paths=train_paths)
         print(f"\n== train (s per optimiser step, model.train's step, interleaved: {', '.join(train_paths)}; "

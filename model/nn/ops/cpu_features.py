@@ -60,9 +60,11 @@ def native_bf16_matmul() -> bool:
     return _probe_bf16_faster()
 
 
-def bf16_fallback_note(device: str) -> str | None:
-    """Why bf16 autocast should not run on `device` (one line), or None when it should."""
-    if not device.startswith("cpu") or native_bf16_matmul():
+def bf16_fallback_note(device: str, native: bool | None = None) -> str | None:
+    """Why bf16 autocast should not run on `device` (one line), or None when it should.
+
+    `native`: whether the CPU multiplies bf16 in hardware; None asks native_bf16_matmul (tests pass it)."""
+    if not device.startswith("cpu") or (native_bf16_matmul() if native is None else native):
         return None
     name = cpu_info()[0] or "this CPU"
     return (f"--bf16: {name} has no native bf16 matmul ({' / '.join(BF16_FLAGS)}), where bf16 autocast runs an "
