@@ -44,6 +44,7 @@ class ModelConfig:
     scan_path: str = "auto"
     fused: bool = True                     # allow the fused no-grad inference forward (below)
     canonical: bool = False                # inputs/outputs in each window's body-centred frame (body.canonical)
+    out_skip: bool = False                 # MMD only: the feature-mapping output also feeds pose_out (below)
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
@@ -429,6 +430,12 @@ class MMDDenoiser(nn.Module):
         self.up1_mlp = stage_mlp(3 * D, D)
         self.dec2 = MambaStage(d2, D, T, D, cfg)                       # (B, T, D)
         self.pose_out = nn.Linear(D, POSE_DIM)
+        # out_skip: a path from the feature mapping straight to the output, around the U-shape, so the
+        # tracked head and hands can reach their own joints as directly as in the MLP peer. Zero at the
+        # start: a network grown from weights without it computes what they did (grow_state_dict).
+        self.skip_out = nn.Linear(D, POSE_DIM, bias=False) if cfg.out_skip else None
+        if self.skip_out is not None:
+            nn.init.zeros_(self.skip_out.weight)
 
     def forward(self, x_t: Tensor, t: Tensor, sparse: Tensor) -> Tensor:
         """x_t (B, T, 132), t (B,), sparse (B, T, 54) -> predicted x0 (B, T, 132)."""
@@ -436,12 +443,14 @@ class MMDDenoiser(nn.Module):
         h = torch.cat([self.sparse_in(sparse), self.pose_in(x_t)], dim=-1)
         for blk in self.mapping:
             h = blk(h, emb)
+        h0 = h                                                         # (B, T, D)
         s1 = self.enc1(h, emb)
         s2 = self.enc2(self.down1(_pool(s1)), emb)
         h = self.mid(self.down2(_pool(s2)), emb)
         h = self.dec1(self.up2_mlp(torch.cat([_up(self.up2, h), s2], -1)), emb)
         h = self.dec2(self.up1_mlp(torch.cat([_up(self.up1, h), s1], -1)), emb)
-        return self.pose_out(h)
+        out = self.pose_out(h)                                         # (B, T, 132)
+        return out if self.skip_out is None else out + self.skip_out(h0)
 
 
 def _pool(x: Tensor) -> Tensor:
@@ -473,11 +482,34 @@ class MLPDenoiser(nn.Module):
 
 
 def build_denoiser(cfg: ModelConfig) -> nn.Module:
+    if cfg.out_skip and cfg.arch != "mmd":
+        raise ValueError("out_skip is an MMD switch (the MLP's output already sees its input directly)")
     if cfg.arch == "mmd":
         return MMDDenoiser(cfg)
     if cfg.arch == "mlp":
         return MLPDenoiser(cfg)
     raise ValueError(f"unknown architecture {cfg.arch!r} (expected 'mmd' or 'mlp')")
+
+
+# Switches that only add parameters starting at zero: a network with them computes what one without did.
+GROWABLE = {"out_skip": ("skip_out.",)}
+
+
+def grow_state_dict(model: nn.Module, state: dict[str, Tensor], old: ModelConfig, new: ModelConfig) -> None:
+    """Load `state` (weights of config `old`) into `model` (config `new`), where `new` differs from `old` only by
+    switching on GROWABLE switches; their parameters keep their zero start. Anything else is a ValueError."""
+    differ = {k for k in new.to_dict() if new.to_dict()[k] != old.to_dict()[k]}
+    bad = sorted(k for k in differ if k not in GROWABLE or not getattr(new, k))
+    if bad:
+        raise ValueError(f"weights of one network cannot start another that differs in {', '.join(bad)} "
+                         f"(only switching on {', '.join(GROWABLE)} keeps what they compute)")
+    grown = tuple(p for k in differ for p in GROWABLE[k])
+    own = model.state_dict()
+    missing = [k for k in own if k not in state and not k.startswith(grown)]
+    unexpected = [k for k in state if k not in own]
+    if missing or unexpected:
+        raise ValueError(f"weights do not match config {old.arch} (missing {missing[:3]}, unexpected {unexpected[:3]})")
+    model.load_state_dict({**{k: v for k, v in own.items() if k.startswith(grown)}, **state}, strict=True)
 
 
 def count_parameters(model: nn.Module) -> int:
@@ -489,6 +521,7 @@ CONFIGS: dict[str, dict] = {
     "mmd": {},
     "mmd_small": dict(latent=64, blocks=[2, 1, 1, 1, 2]),
     "mmd_mid": dict(latent=128, blocks=[2, 1, 1, 1, 2]),   # the AGRoL peer's size and step time on CPU
+    "mmd_mid_skip": dict(latent=128, blocks=[2, 1, 1, 1, 2], out_skip=True),
     "mmd_tiny": dict(latent=16, window=16, blocks=[1, 1, 1, 1, 1]),
     "mmd_forward_tmm": dict(bidirectional=False),
     "mmd_no_smm": dict(spatial=False),

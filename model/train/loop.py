@@ -24,7 +24,7 @@ from tqdm import tqdm
 from ..errors import WeightsError
 from ..nn.diffusion import Diffusion
 from ..nn.ops.cpu_features import bf16_fallback_note
-from ..nn.network import CONFIGS, ModelConfig, build_denoiser, count_parameters, named_config
+from ..nn.network import CONFIGS, ModelConfig, build_denoiser, count_parameters, grow_state_dict, named_config
 from ..nn.weights import LICENCE_NOTE, config_from_info, save_weights
 from ..body.canonical import model_frame, pose_from_model_frame
 
@@ -354,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
     elif args.init:
         from ..nn.weights import load_weights
         init = load_weights(args.init)
-        cfg = init.config
+        cfg = ModelConfig.from_dict({**init.config.to_dict(), **overrides}) if overrides else init.config
     else:
         cfg = named_config(args.config or "mmd", **overrides)
     args.config = args.config or cfg_name(cfg)
@@ -389,7 +389,10 @@ def main(argv: list[str] | None = None) -> int:
         elapsed0 = trained_seconds(history)
         print(f"resumed from {ckpt_path} at step {step} ({elapsed0 / 60:.1f} min trained)")
     elif init is not None:
-        model.load_state_dict(init.model.state_dict())
+        try:  # --set may switch on what only grows the network (GROWABLE), never what changes it
+            grow_state_dict(model, init.model.state_dict(), init.config, cfg)
+        except ValueError as e:
+            ap.error(f"--init {args.init}: {e}")
         mean, std = init.mean.cpu(), init.std.cpu()
         step = int(init.meta.get("steps", 0))
         elapsed0 = float(init.meta.get("train_minutes", 0.0)) * 60

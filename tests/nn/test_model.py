@@ -12,7 +12,7 @@ from model.body import features
 from model.body import skeleton
 from model.nn.diffusion import Diffusion, cosine_alphas_cumprod, respaced_timesteps
 from model.nn.inference import Cancelled, Reconstructor
-from model.nn.network import CONFIGS, build_denoiser, count_parameters, named_config
+from model.nn.network import CONFIGS, build_denoiser, count_parameters, grow_state_dict, named_config
 from model.nn.weights import load_weights, read_info, save_weights
 from helpers import ROOT
 
@@ -52,6 +52,28 @@ def test_bidirectional_module_sees_the_future_and_forward_only_does_not():
         y2 = stage(x2, emb)
         changed = not torch.allclose(y1[:, :60], y2[:, :60], atol=1e-6)
         assert changed == expect_change
+
+
+def test_out_skip_starts_at_zero_grows_from_weights_without_it_and_learns():
+    base_cfg = named_config("mmd_mid", latent=16)
+    skip_cfg = named_config("mmd_mid_skip", latent=16)
+    assert skip_cfg.out_skip and not base_cfg.out_skip
+    torch.manual_seed(0)
+    base = build_denoiser(base_cfg)
+    grown = build_denoiser(skip_cfg)
+    grow_state_dict(grown, base.state_dict(), base_cfg, skip_cfg)
+    x, t, sp = torch.randn(2, 96, 132), torch.tensor([0, 800]), torch.randn(2, 96, 54)
+    with torch.no_grad():  # the zero start: the grown network computes what its weights did, fused path too
+        assert torch.allclose(grown(x, t, sp), base(x, t, sp), atol=1e-6)
+    grown.train()
+    grown(x, t, sp).square().mean().backward()
+    assert grown.skip_out.weight.grad.abs().sum() > 0  # and the new path learns from the first step
+    # only switching on a growable switch keeps what the weights compute; anything else is refused
+    for cfg in (named_config("mmd_mid", latent=32), named_config("mmd_mid_skip", latent=16, spatial=False)):
+        with pytest.raises(ValueError, match="differs in"):
+            grow_state_dict(build_denoiser(cfg), base.state_dict(), base_cfg, cfg)
+    with pytest.raises(ValueError, match="out_skip is an MMD switch"):
+        build_denoiser(named_config("agrol_small", out_skip=True))
 
 
 def test_schedule_and_respacing():

@@ -83,6 +83,14 @@ def test_train_resume_export(tmp_path, samples_dir, monkeypatch, capsys):
             train.main(more + ["--steps", "9", *other])
     assert (out2 / "config.json").read_text() == before
     assert train.main(more + ["--steps", "9", "--config", "mmd_tiny"]) == 0  # the same network, named: fine
+    # --init may grow the network by a switch whose parameters start at zero (out_skip), nothing else
+    grown = ["--data", str(cache), "--batch", "4", "--threads", "1", "--val-every", "2",
+             "--init", str(out / "final.safetensors")]
+    assert train.main(grown + ["--out", str(tmp_path / "grown"), "--steps", "6", "--set", "out_skip=true"]) == 0
+    assert read_info(tmp_path / "grown" / "final.safetensors")["config"]["out_skip"] is True
+    with pytest.raises(SystemExit):
+        train.main(grown + ["--out", str(tmp_path / "changed"), "--steps", "6", "--set", "latent=32"])
+    assert not (tmp_path / "changed" / "checkpoint.safetensors").exists()
     # a model in the window frame trains, resumes and runs the same way; the frame is in its file
     out3 = tmp_path / "run3"
     canon = ["--config", "mmd_tiny", "--set", "canonical=true", "--data", str(cache), "--out", str(out3),
