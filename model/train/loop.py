@@ -568,7 +568,7 @@ def dataset_windows(data, split: str, datasets, window: int, n: int,
 
 
 RECIPE_KEYS = ("batch", "lr", "schedule", "warmup", "timesteps", "t_spread", "fk_pos", "fk_vel", "fk_hand", "fk_head",
-               "weight_decay", "ema", "config", "init", "bf16", "mirror", "share")
+               "weight_decay", "ema", "config", "set", "init", "bf16", "mirror", "share")
 
 
 def recipe(args: dict, datasets) -> dict:

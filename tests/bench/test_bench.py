@@ -147,3 +147,14 @@ def test_train_section_skips_emulated_bf16() -> None:
     assert "bf16_s_per_step" not in row and "bf16" in row["bf16_note"]
     with pytest.raises(ValueError, match="against fp32"):
         bench.bench_train([("mmd_tiny", named_config("mmd_tiny"))], batch=2, repeats=1, paths=("bf16",))
+
+
+def test_step_profile_splits_a_step_and_times_variants_side_by_side(tmp_path: Path) -> None:
+    from model.bench import step_profile
+    out = tmp_path / "p.json"
+    assert step_profile.main(["--config", "mmd_tiny", "--vary", "d_state=8", "--rounds", "1", "--batch", "2",
+                              "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert set(r["seconds_per_step"]) == {"mmd_tiny", "d_state=8"} and all(map(_positive, r["seconds_per_step"].values()))
+    assert r["ops"] and 0 < sum(o["share"] for o in r["ops"]) <= 1 + 1e-9
+    assert r["bmm"] and all(_positive(b["gflops"]) for b in r["bmm"])

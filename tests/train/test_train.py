@@ -87,7 +87,9 @@ def test_train_resume_export(tmp_path, samples_dir, monkeypatch, capsys):
     grown = ["--data", str(cache), "--batch", "4", "--threads", "1", "--val-every", "2",
              "--init", str(out / "final.safetensors")]
     assert train.main(grown + ["--out", str(tmp_path / "grown"), "--steps", "6", "--set", "out_skip=true"]) == 0
-    assert read_info(tmp_path / "grown" / "final.safetensors")["config"]["out_skip"] is True
+    grown_info = read_info(tmp_path / "grown" / "final.safetensors")
+    assert grown_info["config"]["out_skip"] is True
+    assert grown_info["meta"]["segments"][-1]["recipe"]["set"] == ["out_skip=true"]  # how it was grown, on record
     with pytest.raises(SystemExit):
         train.main(grown + ["--out", str(tmp_path / "changed"), "--steps", "6", "--set", "latent=32"])
     assert not (tmp_path / "changed" / "checkpoint.safetensors").exists()
