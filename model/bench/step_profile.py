@@ -35,20 +35,24 @@ def _setup(name: str, overrides: dict, batch: int):
 def profile_step(name: str, batch: int = 32, rows: int = 12) -> tuple[list[dict], list[dict]]:
     """Over two steps (after one warm-up): the operators with the most self time (name, share, ms per step),
     and the batched matmuls (the grouped in/out projections) by shape with their GFLOP/s, slowest first."""
-    step = _setup(name, {}, batch)
+    step, profiled = _setup(name, {}, batch), 2
     step()
     with torch.profiler.profile(record_shapes=True) as prof:
-        step(), step()
+        for _ in range(profiled):
+            step()
+
+    def ms_per_step(e) -> float:  # profiler times are microseconds over all profiled steps
+        return e.self_cpu_time_total / profiled / 1e3
+
     events = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)
     total = sum(e.self_cpu_time_total for e in events)
-    ops = [{"op": e.key, "share": e.self_cpu_time_total / total, "ms_per_step": e.self_cpu_time_total / 2e3}
-           for e in events[:rows]]
+    ops = [{"op": e.key, "share": e.self_cpu_time_total / total, "ms_per_step": ms_per_step(e)} for e in events[:rows]]
     bmm = []
     for e in prof.key_averages(group_by_input_shape=True):
         if e.key == "aten::bmm" and e.self_cpu_time_total > 0 and len(e.input_shapes) >= 2:
             (g, m, k), (_, _, n) = e.input_shapes[0], e.input_shapes[1]
             flops = 2 * g * m * k * n * e.count
-            bmm.append({"shape": f"{g}x{m}x{k} @ {k}x{n}", "ms_per_step": e.self_cpu_time_total / 2e3,
+            bmm.append({"shape": f"{g}x{m}x{k} @ {k}x{n}", "ms_per_step": ms_per_step(e),
                         "gflops": flops / (e.self_cpu_time_total * 1e-6) / 1e9})
     return ops, sorted(bmm, key=lambda r: -r["ms_per_step"])[:rows]
 

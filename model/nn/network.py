@@ -498,18 +498,14 @@ GROWABLE = {"out_skip": ("skip_out.",)}
 def grow_state_dict(model: nn.Module, state: dict[str, Tensor], old: ModelConfig, new: ModelConfig) -> None:
     """Load `state` (weights of config `old`) into `model` (config `new`), where `new` differs from `old` only by
     switching on GROWABLE switches; their parameters keep their zero start. Anything else is a ValueError."""
-    differ = {k for k in new.to_dict() if new.to_dict()[k] != old.to_dict()[k]}
-    bad = sorted(k for k in differ if k not in GROWABLE or not getattr(new, k))
+    a, b = old.to_dict(), new.to_dict()
+    differ = {k for k in b if b[k] != a[k]}
+    bad = sorted(k for k in differ if k not in GROWABLE or not b[k])
     if bad:
         raise ValueError(f"weights of one network cannot start another that differs in {', '.join(bad)} "
                          f"(only switching on {', '.join(GROWABLE)} keeps what they compute)")
-    grown = tuple(p for k in differ for p in GROWABLE[k])
-    own = model.state_dict()
-    missing = [k for k in own if k not in state and not k.startswith(grown)]
-    unexpected = [k for k in state if k not in own]
-    if missing or unexpected:
-        raise ValueError(f"weights do not match config {old.arch} (missing {missing[:3]}, unexpected {unexpected[:3]})")
-    model.load_state_dict({**{k: v for k, v in own.items() if k.startswith(grown)}, **state}, strict=True)
+    grown = tuple(p for k in differ for p in GROWABLE[k])  # `state` fits `old`: strict loading checks the rest
+    model.load_state_dict({**{k: v for k, v in model.state_dict().items() if k.startswith(grown)}, **state}, strict=True)
 
 
 def count_parameters(model: nn.Module) -> int:
