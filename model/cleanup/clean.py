@@ -6,8 +6,11 @@ result) after, in this order:
 1. **Head**: the root is moved so the head joint sits exactly on the tracked head joint, and the head
    bone takes the tracked orientation (a local rotation of the neck's child only).
 2. **Hands**: two-bone IK on each arm (shoulder -> elbow -> wrist; the elbow flexes about the hinge axis
-   the model gave it, the shoulder swings the arm) puts the wrist on the tracked wrist; the hand takes the tracked orientation. A
-   target beyond reach leaves the arm straight, pointing at it.
+   the model gave it, the shoulder swings the arm) puts the wrist on the tracked wrist; the hand takes the
+   tracked orientation. A wrist beyond the arm's reach is reached by the collar turning the shoulder
+   towards it (a shrug); where even that falls short, first the chest twists about its up axis (up to
+   35 deg), then it leans towards the wrist about the head (up to 15 deg; the head stays), each eased over
+   0.2 s. A target beyond all of these leaves the arm straight, pointing at it.
 3. **Feet** (``feet=True``): contacts are found per foot from the predicted foot joint's speed
    (smoothed over 0.1 s: < 0.6 m/s to enter, > 0.9 m/s to leave) and height (its sole within 8 cm of
    the floor), kept if they last 0.15 s; gaps under 0.1 s are closed. During a contact the ankle and
@@ -185,14 +188,67 @@ def _twist_chest(local: np.ndarray, trans: np.ndarray, rest: np.ndarray, targets
     ok = deficit <= 0
     cost = np.where(ok, np.abs(grid)[:, None], np.inf)
     pick = np.where(ok.any(axis=0), cost.argmin(axis=0), deficit.argmin(axis=0))
-    best = np.where(need, grid[pick], 0.0)
+    ang = _ease(np.where(need, grid[pick], 0.0)[:, None], fps)[:, 0]
+    f = ang != 0  # the other frames keep their pose bit for bit
+    g = _axis_angle(axis[f], ang[f]) @ glob[f, _CHEST]
+    local[f, _CHEST] = np.swapaxes(glob[f, skeleton.PARENTS[_CHEST]], -1, -2) @ g
+    return True
+
+
+def _ease(best: np.ndarray, fps: float) -> np.ndarray:
+    """Per-frame corrections (N, D) (zero where none is needed) eased in and out over 0.2 s: each frame
+    holds the largest correction within 0.2 s, smoothed over 0.05 s, and never less than its own."""
     win = max(1, int(round(0.2 * fps)))
-    held = np.array([best[max(0, i - win):i + win + 1][np.abs(best[max(0, i - win):i + win + 1]).argmax()]
-                     for i in range(len(best))])
+    size = np.linalg.norm(best, axis=-1)
+    held = np.stack([best[max(0, i - win) + size[max(0, i - win):i + win + 1].argmax()] for i in range(len(best))])
     eased = _gauss(held, 0.05 * fps)
-    ang = np.where(np.abs(eased) >= np.abs(best), eased, best)
-    g = _axis_angle(axis, ang) @ glob[:, _CHEST]
-    local[:, _CHEST] = np.swapaxes(glob[:, skeleton.PARENTS[_CHEST]], -1, -2) @ g
+    return np.where((np.linalg.norm(eased, axis=-1) >= size)[:, None], eased, best)
+
+
+def _rotvec_matrix(v: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) rotations from non-zero rotation vectors (N, 3) (axis times angle, radians)."""
+    return _axis_angle(_unit(v), np.linalg.norm(v, axis=-1))
+
+
+def _lean_chest(local: np.ndarray, trans: np.ndarray, rest: np.ndarray, targets: np.ndarray, fps: float,
+                max_deg: float = 15.0) -> bool:
+    """Where a wrist is still out of reach after the twist (the arm already points at it: a target far to
+    the side or above), lean the chest about the head towards it by the smallest angle up to ``max_deg``
+    that brings both wrists within reach, eased over 0.2 s; the root moves so the head stays where it was.
+    (The twist alone left the sample recording's left wrist 1.02 cm off the tracking for 6 frames.)
+    Returns whether anything moved."""
+    pos, glob = fk_np(local, trans, rest)
+    off = _offsets(rest)
+    head = pos[:, skeleton.HEAD]
+    spans, collars = [], []
+    for shoulder, elbow, wrist in ARMS:
+        collars.append(skeleton.PARENTS[shoulder])
+        spans.append(float(np.linalg.norm(off[shoulder]) + np.linalg.norm(off[elbow]) + np.linalg.norm(off[wrist]))
+                     - 2e-4)
+    deficit = np.stack([np.linalg.norm(targets[:, 1 + k, :3, 3] - pos[:, c], axis=-1) - spans[k]
+                        for k, c in enumerate(collars)])  # (2, N)
+    need = deficit.max(axis=0) > 0
+    if not need.any():
+        return False
+    worst = deficit.argmax(axis=0)
+    rel = pos[np.arange(len(local)), np.array(collars)[worst]] - head  # the worse arm's collar about the head
+    aim = targets[np.arange(len(local)), 1 + worst, :3, 3] - head
+    axis = _unit(np.cross(rel, aim))
+    grid = np.radians(np.linspace(0.0, max_deg, 61))
+    trial = np.zeros((len(grid), len(local)))
+    for i, a in enumerate(grid):
+        rot = _axis_angle(axis, np.full(len(local), a))
+        for k, c in enumerate(collars):
+            moved = head + (rot @ (pos[:, c] - head)[..., None])[..., 0]
+            trial[i] = np.maximum(trial[i], np.linalg.norm(targets[:, 1 + k, :3, 3] - moved, axis=-1) - spans[k])
+    ok = trial <= 0
+    pick = np.where(ok.any(axis=0), np.where(ok, np.arange(len(grid))[:, None], len(grid)).min(axis=0),
+                    trial.argmin(axis=0))
+    lean = _ease(np.where(need[:, None], axis * grid[pick][:, None], 0.0), fps)
+    f = np.linalg.norm(lean, axis=-1) > 0  # the other frames keep their pose bit for bit
+    rot, chest = _rotvec_matrix(lean[f]), pos[f, _CHEST]
+    local[f, _CHEST] = np.swapaxes(glob[f, skeleton.PARENTS[_CHEST]], -1, -2) @ (rot @ glob[f, _CHEST])
+    trans[f] += head[f] - (chest + (rot @ (head[f] - chest)[..., None])[..., 0])  # the head back where it was
     return True
 
 
@@ -371,6 +427,9 @@ def clean_motion(motion: Motion, targets: np.ndarray | None = None, options: Cle
         if _twist_chest(local, trans, rest, targets, motion.fps) and opts.pin_head:
             pos, glob = fk_np(local, trans, rest)  # the twist moved the head a little: pin it again
             trans += targets[:, 0, :3, 3] - pos[:, skeleton.HEAD]
+        _lean_chest(local, trans, rest, targets, motion.fps)  # keeps the head where it is
+        if opts.pin_head:  # the twist and the lean turned the neck: the head takes the tracked orientation again
+            glob = fk_np(local, trans, rest)[1]
             local[:, skeleton.HEAD] = np.swapaxes(glob[:, skeleton.PARENTS[skeleton.HEAD]], -1, -2) @ targets[:, 0, :3, :3]
         pos, glob = fk_np(local, trans, rest)
         off = _offsets(rest)
@@ -380,9 +439,9 @@ def clean_motion(motion: Motion, targets: np.ndarray | None = None, options: Cle
             reach = float(np.linalg.norm(off[elbow]) + np.linalg.norm(off[wrist])) - 1e-4
             target = targets[:, 1 + k, :3, 3]
             new_sh, turned = _reach_towards(pos[:, collar], pos[:, shoulder] - pos[:, collar], target, target, reach)
-            if (turned > 0).any():
-                g = rotation_between(pos[:, shoulder] - pos[:, collar], new_sh - pos[:, collar]) @ glob[:, collar]
-                local[:, collar] = np.swapaxes(glob[:, skeleton.PARENTS[collar]], -1, -2) @ g
+            f = turned > 0  # only there: the other frames keep their pose bit for bit
+            g = rotation_between(pos[f, shoulder] - pos[f, collar], new_sh[f] - pos[f, collar]) @ glob[f, collar]
+            local[f, collar] = np.swapaxes(glob[f, skeleton.PARENTS[collar]], -1, -2) @ g
         pos, glob = fk_np(local, trans, rest)
         for k, chain in enumerate(ARMS):
             report.hand_residual[k] = _solve_chain(local, glob, pos, chain, targets[:, 1 + k, :3, 3], rest)

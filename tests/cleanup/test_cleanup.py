@@ -134,6 +134,39 @@ def test_limb_ik_flexes_the_middle_joint_about_its_own_hinge(take):
         pos, glob = fk_np(local, trans, rest)
 
 
+def test_wrist_out_of_reach_to_the_side_is_reached_by_a_lean(take):
+    """A tracked wrist a little beyond the straight arm, where a twist of the chest cannot bring it nearer
+    (straight out from the collar): the chest leans towards it about the head, eased in and out; the
+    wrist and head are on their targets, frames well away from it are untouched."""
+    from model.cleanup import clean as C
+    gt = Motion(take.local_rot[:180].double(), take.trans[:180].double(), take.fps)
+    targets = targets_of(gt)
+    rest = gt.rest_joints(torch.float64).numpy()
+    pos = fk_np(gt.local_rot.numpy(), gt.trans.numpy(), rest)[0]
+    off = C._offsets(rest)
+    shoulder, elbow, wrist = C.ARMS[0]
+    collar = skeleton.PARENTS[shoulder]
+    span = np.linalg.norm(off[[shoulder, elbow, wrist]], axis=-1).sum()
+    far = targets.copy()
+    side = np.cross(gt.global_joints()[1][:, C._CHEST].numpy() @ np.array([0.0, 1.0, 0.0]), [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side, axis=-1, keepdims=True)  # level, across the chest
+    f = slice(80, 100)
+    out = np.sign(np.sum(side[f] * (pos[f, collar] - pos[f, C._CHEST]), axis=-1))[:, None] * side[f]  # the arm's side
+    far[f, 1, :3, 3] = pos[f, collar] + (span + 0.02) * out
+    assert (np.linalg.norm(far[f, 1, :3, 3] - pos[f, collar], axis=-1) > span + 0.015).all()  # out of reach
+    ref, _ = clean_motion(gt, targets, CleanupOptions(feet=False))
+    fixed, rep = clean_motion(gt, far, CleanupOptions(feet=False))
+    m = cleanup_metrics(fixed, targets=far)
+    assert m["wrist_cm"] < 0.01 and m["head_cm"] < 0.01 and rep.hand_residual.max() < 1e-4
+    change = np.swapaxes(ref.global_joints()[1][:, C._CHEST].numpy(), -1, -2) @ fixed.global_joints()[1][:, C._CHEST].numpy()
+    turn = np.degrees(np.arccos(np.clip((np.trace(change, axis1=1, axis2=2) - 1) / 2, -1, 1)))  # the chest's turn
+    assert turn.max() > 5.0 and np.abs(np.diff(turn)).max() < 0.15 * turn.max()  # eased in and out, no snap
+    away = np.r_[0:50, 150:180]  # (rounding in the re-pinned root shifts a straight arm's IK by < 1e-9)
+    assert torch.allclose(fixed.local_rot[away], ref.local_rot[away], rtol=0, atol=1e-8)
+    assert torch.allclose(fixed.trans[away], ref.trans[away], rtol=0, atol=1e-12)
+    assert (fixed.trans - ref.trans).norm(dim=-1).max() < 0.05  # a lean, not a walk
+
+
 def test_switches_and_floor(take):
     gt = scaled(take, 1.0)
     bad = sliding(gt)
