@@ -45,6 +45,7 @@ class ModelConfig:
     fused: bool = True                     # allow the fused no-grad inference forward (below)
     canonical: bool = False                # inputs/outputs in each window's body-centred frame (body.canonical)
     out_skip: bool = False                 # MMD only: the feature-mapping output also feeds pose_out (below)
+    refine: int = 0                        # MMD only: per-frame MLP blocks on the U-shape's output (FrameRefine)
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
@@ -392,6 +393,25 @@ class MLPBlock(nn.Module):
         return x + F.silu(self.channel(self.norm1(x)))
 
 
+class FrameRefine(nn.Module):
+    """A per-frame residual MLP (width 4D) on the U-shape's output h, fed also the feature mapping's output
+    h0 and the timestep: the per-frame depth the MLP peer has (12 blocks) and MMD's stages lack (one channel
+    mix per block). Its last layer starts at zero, so a network grown with it computes what it did."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.norm = nn.LayerNorm(2 * dim)
+        self.fc1 = nn.Linear(2 * dim, 4 * dim)
+        self.emb_fc = nn.Linear(dim, 4 * dim)
+        self.fc2 = nn.Linear(4 * dim, dim)
+        nn.init.zeros_(self.fc2.weight)
+        nn.init.zeros_(self.fc2.bias)
+
+    def forward(self, h: Tensor, h0: Tensor, emb: Tensor) -> Tensor:
+        """h, h0 (B, T, D), emb (B, 1, D) -> (B, T, D)."""
+        return h + self.fc2(F.silu(self.fc1(self.norm(torch.cat([h, h0], -1))) + self.emb_fc(F.silu(emb))))
+
+
 def timestep_embedding(t: Tensor, dim: int) -> Tensor:
     """Sinusoidal embedding of integer timesteps: (B,) -> (B, 1, dim)."""
     half = torch.arange(0, dim, 2, dtype=torch.float32, device=t.device)
@@ -436,6 +456,7 @@ class MMDDenoiser(nn.Module):
         self.skip_out = nn.Linear(D, POSE_DIM, bias=False) if cfg.out_skip else None
         if self.skip_out is not None:
             nn.init.zeros_(self.skip_out.weight)
+        self.refine = nn.ModuleList(FrameRefine(D) for _ in range(cfg.refine))   # (B, T, D) -> (B, T, D)
 
     def forward(self, x_t: Tensor, t: Tensor, sparse: Tensor) -> Tensor:
         """x_t (B, T, 132), t (B,), sparse (B, T, 54) -> predicted x0 (B, T, 132)."""
@@ -449,6 +470,8 @@ class MMDDenoiser(nn.Module):
         h = self.mid(self.down2(_pool(s2)), emb)
         h = self.dec1(self.up2_mlp(torch.cat([_up(self.up2, h), s2], -1)), emb)
         h = self.dec2(self.up1_mlp(torch.cat([_up(self.up1, h), s1], -1)), emb)
+        for blk in self.refine:
+            h = blk(h, h0, emb)                                        # (B, T, D)
         out = self.pose_out(h)                                         # (B, T, 132)
         return out if self.skip_out is None else out + self.skip_out(h0)
 
@@ -484,6 +507,10 @@ class MLPDenoiser(nn.Module):
 def build_denoiser(cfg: ModelConfig) -> nn.Module:
     if cfg.out_skip and cfg.arch != "mmd":
         raise ValueError("out_skip is an MMD switch (the MLP's output already sees its input directly)")
+    if cfg.refine and cfg.arch != "mmd":
+        raise ValueError("refine is an MMD switch (the MLP is per-frame blocks already: mlp_layers)")
+    if cfg.refine < 0:
+        raise ValueError(f"refine counts blocks: 0 or more, got {cfg.refine}")
     if cfg.arch == "mmd":
         return MMDDenoiser(cfg)
     if cfg.arch == "mlp":
@@ -491,21 +518,29 @@ def build_denoiser(cfg: ModelConfig) -> nn.Module:
     raise ValueError(f"unknown architecture {cfg.arch!r} (expected 'mmd' or 'mlp')")
 
 
-# Switches that only add parameters starting at zero: a network with them computes what one without did.
-GROWABLE = {"out_skip": ("skip_out.",)}
+# Switches that only add parameters starting at zero: a network with them computes what one without did
+# (raising `refine` adds blocks after the ones there).
+GROWABLE = {"out_skip": ("skip_out.",), "refine": ("refine.",)}
 
 
 def grow_state_dict(model: nn.Module, state: dict[str, Tensor], old: ModelConfig, new: ModelConfig) -> None:
     """Load `state` (weights of config `old`) into `model` (config `new`), where `new` differs from `old` only by
-    switching on GROWABLE switches; their parameters keep their zero start. Anything else is a ValueError."""
-    a, b = old.to_dict(), new.to_dict()
-    differ = {k for k in b if b[k] != a[k]}
-    bad = sorted(k for k in differ if k not in GROWABLE or not b[k])
+    switching on (or raising) GROWABLE switches; their parameters keep their zero start. Anything else is a
+    ValueError."""
+    bad = growth_errors(old, new)
     if bad:
         raise ValueError(f"weights of one network cannot start another that differs in {', '.join(bad)} "
-                         f"(only switching on {', '.join(GROWABLE)} keeps what they compute)")
+                         f"(only switching on or raising {', '.join(GROWABLE)} keeps what they compute)")
+    a, b = old.to_dict(), new.to_dict()
+    differ = {k for k in b if b[k] != a[k]}
     grown = tuple(p for k in differ for p in GROWABLE[k])  # `state` fits `old`: strict loading checks the rest
     model.load_state_dict({**{k: v for k, v in model.state_dict().items() if k.startswith(grown)}, **state}, strict=True)
+
+
+def growth_errors(old: ModelConfig, new: ModelConfig) -> list[str]:
+    """The switches in which `new` differs from `old` other than by growing (GROWABLE, switched on or raised)."""
+    a, b = old.to_dict(), new.to_dict()
+    return sorted(k for k in b if b[k] != a[k] and (k not in GROWABLE or not b[k] > a[k]))
 
 
 def count_parameters(model: nn.Module) -> int:
@@ -518,6 +553,7 @@ CONFIGS: dict[str, dict] = {
     "mmd_small": dict(latent=64, blocks=[2, 1, 1, 1, 2]),
     "mmd_mid": dict(latent=128, blocks=[2, 1, 1, 1, 2]),   # the AGRoL peer's size and step time on CPU
     "mmd_mid_skip": dict(latent=128, blocks=[2, 1, 1, 1, 2], out_skip=True),
+    "mmd_mid_refine": dict(latent=128, blocks=[2, 1, 1, 1, 2], out_skip=True, refine=2),
     "mmd_tiny": dict(latent=16, window=16, blocks=[1, 1, 1, 1, 1]),
     "mmd_forward_tmm": dict(bidirectional=False),
     "mmd_no_smm": dict(spatial=False),

@@ -24,7 +24,8 @@ from tqdm import tqdm
 from ..errors import WeightsError
 from ..nn.diffusion import Diffusion
 from ..nn.ops.cpu_features import bf16_fallback_note
-from ..nn.network import CONFIGS, ModelConfig, build_denoiser, count_parameters, grow_state_dict, named_config
+from ..nn.network import (CONFIGS, GROWABLE, ModelConfig, build_denoiser, count_parameters, grow_state_dict, growth_errors,
+                          named_config)
 from ..nn.weights import LICENCE_NOTE, config_from_info, save_weights
 from ..body.canonical import model_frame, pose_from_model_frame
 
@@ -95,11 +96,17 @@ def cfg_name(cfg: ModelConfig) -> str:
     return next((n for n in CONFIGS if named_config(n) == cfg), cfg.arch)
 
 
-def load_checkpoint(path: Path, model, ema: EMA, opt: torch.optim.Optimizer):
+def load_checkpoint(path: Path, model, ema: EMA, opt: torch.optim.Optimizer, grown_from: ModelConfig | None = None):
+    """Restore a run (model, EMA, Adam moments) into `model`; with `grown_from` (the checkpoint's config) the
+    model is that network grown by GROWABLE switches: the new parameters, their EMA and moments start afresh."""
     meta = checkpoint_meta(path)
     t = load_file(str(path))
-    model.load_state_dict({k[6:]: v for k, v in t.items() if k.startswith("model.")})
-    ema.shadow = {k[4:]: v for k, v in t.items() if k.startswith("ema.")}
+    state = {k[6:]: v for k, v in t.items() if k.startswith("model.")}
+    if grown_from is None:
+        model.load_state_dict(state)
+    else:
+        grow_state_dict(model, state, grown_from, model.cfg)
+    ema.shadow = {**ema.shadow, **{k[4:]: v for k, v in t.items() if k.startswith("ema.")}}
     opt_step = torch.tensor(float(meta["opt_step"]))
     for n, p in model.named_parameters():
         if f"opt.{n}.exp_avg" in t:
@@ -265,7 +272,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", default=None,
                     help="a name from model.network.CONFIGS (default mmd); a resumed run keeps its checkpoint's config")
     ap.add_argument("--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE",
-                    help="config overrides, JSON values (repeatable: --set a=1 --set b=2 sets both)")
+                    help="config overrides, JSON values (repeatable: --set a=1 --set b=2 sets both); with --init or "
+                         "a resume only switches that grow the network (out_skip=true, refine=N), their new "
+                         "parameters starting at zero")
     ap.add_argument("--data", default=None, help="dataset cache folder (python -m model.corpus.dataset)")
     ap.add_argument("--datasets", default="bandai2,bandai1", help="comma-separated: bandai2, bandai1 or both")
     ap.add_argument("--out", required=True, help="run folder")
@@ -342,15 +351,18 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / "checkpoint.safetensors"
-    init = None
-    if ckpt_path.exists():  # resume: the network is the checkpoint's, however the run was started
+    init = grown_from = None
+    if ckpt_path.exists():  # resume: the network is the checkpoint's, however the run was started ...
         cfg = checkpoint_config(ckpt_path)
         if args.config is not None or overrides:
             asked = (named_config(args.config, **overrides) if args.config
                      else ModelConfig.from_dict({**cfg.to_dict(), **overrides}))
-            if asked != cfg:
+            if asked != cfg and growth_errors(cfg, asked):
                 ap.error(f"{ckpt_path} holds a different network than --config/--set ask for; a resume keeps its "
-                         f"checkpoint's config: drop --config/--set, or train into a new --out")
+                         f"checkpoint's config (or grows it: --set with {', '.join(GROWABLE)} alone): drop "
+                         f"--config/--set, or train into a new --out")
+            if asked != cfg:  # ... or that network grown by GROWABLE switches (new parameters from zero)
+                grown_from, cfg = cfg, asked
     elif args.init:
         from ..nn.weights import load_weights
         init = load_weights(args.init)
@@ -385,9 +397,10 @@ def main(argv: list[str] | None = None) -> int:
     elapsed0 = 0.0
     if ckpt_path.exists():
         ema = EMA(model, args.ema)
-        step, mean, std, history = load_checkpoint(ckpt_path, model, ema, opt)
+        step, mean, std, history = load_checkpoint(ckpt_path, model, ema, opt, grown_from)
         elapsed0 = trained_seconds(history)
-        print(f"resumed from {ckpt_path} at step {step} ({elapsed0 / 60:.1f} min trained)")
+        print(f"resumed from {ckpt_path} at step {step} ({elapsed0 / 60:.1f} min trained)"
+              + (f", grown by {' '.join(args.set or [])}" if grown_from else ""))
     elif init is not None:
         try:  # --set may switch on what only grows the network (GROWABLE), never what changes it
             grow_state_dict(model, init.model.state_dict(), init.config, cfg)

@@ -76,6 +76,33 @@ def test_out_skip_starts_at_zero_grows_from_weights_without_it_and_learns():
         build_denoiser(named_config("agrol_small", out_skip=True))
 
 
+def test_refine_blocks_start_at_zero_grow_one_by_one_and_learn():
+    skip_cfg = named_config("mmd_mid_skip", latent=16)
+    torch.manual_seed(0)
+    base = build_denoiser(skip_cfg)
+    x, t, sp = torch.randn(2, 96, 132), torch.tensor([0, 800]), torch.randn(2, 96, 54)
+    with torch.no_grad():
+        want = base(x, t, sp)
+    prev, prev_cfg = base, skip_cfg
+    for n in (1, 3):  # grown from none, then from one block to three
+        cfg = named_config("mmd_mid_skip", latent=16, refine=n)
+        grown = build_denoiser(cfg)
+        grow_state_dict(grown, prev.state_dict(), prev_cfg, cfg)
+        assert len(grown.refine) == n
+        with torch.no_grad():
+            assert torch.allclose(grown(x, t, sp), want, atol=1e-6)
+        prev, prev_cfg = grown, cfg
+    grown.train()
+    grown(x, t, sp).square().mean().backward()
+    assert all(b.fc2.weight.grad.abs().sum() > 0 for b in grown.refine)  # each block learns from the first step
+    with pytest.raises(ValueError, match="differs in refine"):  # fewer blocks drop what the weights compute
+        grow_state_dict(build_denoiser(skip_cfg), grown.state_dict(), prev_cfg, skip_cfg)
+    with pytest.raises(ValueError, match="refine is an MMD switch"):
+        build_denoiser(named_config("agrol_small", refine=1))
+    with pytest.raises(ValueError, match="0 or more"):
+        build_denoiser(named_config("mmd_mid", refine=-1))
+
+
 def test_schedule_and_respacing():
     ab = cosine_alphas_cumprod()
     assert ab.shape == (1000,) and bool((ab[1:] < ab[:-1]).all()) and ab[0] > 0.999 and ab[-1] < 1e-3

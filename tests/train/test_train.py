@@ -3,9 +3,9 @@ import json
 
 import pytest
 import torch
+from safetensors.torch import load_file
 
 from model.corpus import dataset
-
 from model.train import loop as train
 from model.nn.inference import Reconstructor
 from model.nn.network import ModelConfig
@@ -83,6 +83,17 @@ def test_train_resume_export(tmp_path, samples_dir, monkeypatch, capsys):
             train.main(more + ["--steps", "9", *other])
     assert (out2 / "config.json").read_text() == before
     assert train.main(more + ["--steps", "9", "--config", "mmd_tiny"]) == 0  # the same network, named: fine
+    # a resume may grow the network (refine: per-frame blocks from zero); the run keeps its step, moments, EMA
+    assert train.main(more + ["--steps", "11", "--set", "refine=1"]) == 0
+    info11 = read_info(out2 / "final.safetensors")
+    assert info11["config"]["refine"] == 1 and info11["meta"]["steps"] == 11
+    assert info11["meta"]["segments"][-1]["recipe"]["set"] == ["refine=1"]
+    ckpt = load_file(str(out2 / "checkpoint.safetensors"))
+    assert "ema.refine.0.fc2.weight" in ckpt and "opt.refine.0.fc2.weight.exp_avg" in ckpt
+    assert ckpt["model.refine.0.fc2.weight"].abs().sum() > 0  # the new block learnt from its zero start
+    for shrink in (["--set", "refine=0"], ["--set", "refine=2", "latent=32"]):
+        with pytest.raises(SystemExit):
+            train.main(more + ["--steps", "12", *shrink])
     # --init may grow the network by a switch whose parameters start at zero (out_skip), nothing else
     grown = ["--data", str(cache), "--batch", "4", "--threads", "1", "--val-every", "2",
              "--init", str(out / "final.safetensors")]
