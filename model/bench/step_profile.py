@@ -17,7 +17,7 @@ import time
 import torch
 
 from ..nn.diffusion import Diffusion
-from ..nn.network import build_denoiser, named_config
+from ..nn.network import build_denoiser, config_overrides, named_config
 from ..train.loop import fk_loss, make_optimizer, train_step
 
 
@@ -80,9 +80,11 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     variants = {args.config: {}}
-    for kv in args.vary:
-        k, _, v = kv.partition("=")
-        variants[kv] = {k: json.loads(v)}
+    for kv in args.vary:  # each KEY=VALUE is a variant of its own
+        try:
+            variants[kv] = config_overrides([kv])
+        except ValueError as e:
+            ap.error(f"--vary {e}")
     ops, bmm = profile_step(args.config, args.batch)
     for o in ops:
         print(f"{o['op']:<40} {o['share']:6.1%} {o['ms_per_step']:9.1f} ms/step")

@@ -9,6 +9,7 @@ N = 16 SSM state size, G = number of scan directions (2 = bidirectional, 1 = for
 from __future__ import annotations
 
 import contextlib
+import json
 import math
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
@@ -58,6 +59,23 @@ class ModelConfig:
     def default_overlap(self) -> int:
         """Frames consecutive windows share at inference unless told: `overlap`, else window // 6."""
         return self.window // 6 if self.overlap is None else self.overlap
+
+
+def config_overrides(items: list[str]) -> dict:
+    """``KEY=VALUE`` strings (VALUE in JSON; a bare word is taken as a string) -> {key: value}, for --set and
+    --vary. A key that is not a ModelConfig field or an item without ``=`` is a ValueError naming it."""
+    out = {}
+    for kv in items:
+        k, eq, v = kv.partition("=")
+        if not eq or not k:
+            raise ValueError(f"{kv!r}: expected KEY=VALUE")
+        if k not in ModelConfig.__dataclass_fields__:
+            raise ValueError(f"{kv!r}: {k} is not a config key (known: {', '.join(ModelConfig.__dataclass_fields__)})")
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v
+    return out
 
 
 def agrol_config(**overrides) -> ModelConfig:

@@ -24,8 +24,8 @@ from tqdm import tqdm
 from ..errors import WeightsError
 from ..nn.diffusion import Diffusion
 from ..nn.ops.cpu_features import bf16_fallback_note
-from ..nn.network import (CONFIGS, GROWABLE, ModelConfig, build_denoiser, count_parameters, grow_state_dict, growth_errors,
-                          named_config)
+from ..nn.network import (CONFIGS, GROWABLE, ModelConfig, build_denoiser, config_overrides, count_parameters,
+                          grow_state_dict, growth_errors, named_config)
 from ..nn.weights import LICENCE_NOTE, config_from_info, save_weights
 from ..body.canonical import model_frame, pose_from_model_frame
 
@@ -317,10 +317,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--export-dtype", choices=("float32", "float16"), default="float32",
                     help="tensor type of the exported file (float16: half the size, e.g. for assets/)")
     args = ap.parse_args(argv)
-    overrides = {}
-    for kv in args.set:
-        k, _, v = kv.partition("=")
-        overrides[k] = json.loads(v)
+    try:
+        overrides = config_overrides(args.set)
+    except ValueError as e:
+        ap.error(f"--set {e}")
     if args.export:
         bad = sorted(set(overrides) - set(EXPORT_SETTINGS))
         if bad:

@@ -158,3 +158,6 @@ def test_step_profile_splits_a_step_and_times_variants_side_by_side(tmp_path: Pa
     assert set(r["seconds_per_step"]) == {"mmd_tiny", "d_state=8"} and all(map(_positive, r["seconds_per_step"].values()))
     assert r["ops"] and 0 < sum(o["share"] for o in r["ops"]) <= 1 + 1e-9
     assert r["bmm"] and all(_positive(b["gflops"]) for b in r["bmm"])
+    for bad in ("d_sate=8", "d_state"):  # a misspelt key or no value: one usage error, no traceback
+        with pytest.raises(SystemExit):
+            step_profile.main(["--config", "mmd_tiny", "--vary", bad, "--rounds", "1"])

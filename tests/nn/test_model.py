@@ -12,7 +12,7 @@ from model.body import features
 from model.body import skeleton
 from model.nn.diffusion import Diffusion, cosine_alphas_cumprod, respaced_timesteps
 from model.nn.inference import Cancelled, Reconstructor
-from model.nn.network import CONFIGS, build_denoiser, count_parameters, grow_state_dict, named_config
+from model.nn.network import CONFIGS, build_denoiser, config_overrides, count_parameters, grow_state_dict, named_config
 from model.nn.weights import load_weights, read_info, save_weights
 from helpers import ROOT
 
@@ -265,3 +265,12 @@ def test_hour_long_recording_stays_under_2gb():
     peak_mb = int(res.stdout.split()[-1]) / 1024
     print(f"peak RSS for 216,000 frames: {peak_mb:.0f} MB")
     assert peak_mb < 2048
+
+
+def test_config_overrides_parse_json_values_and_name_a_bad_item():
+    assert config_overrides(["refine=2", "blocks=[1,1,1,1,1]", "canonical=true", "scan_path=torch"]) == {
+        "refine": 2, "blocks": [1, 1, 1, 1, 1], "canonical": True, "scan_path": "torch"}
+    with pytest.raises(ValueError, match="'refien=2': refien is not a config key"):
+        config_overrides(["refine=1", "refien=2"])
+    with pytest.raises(ValueError, match="expected KEY=VALUE"):
+        config_overrides(["refine"])

@@ -52,6 +52,9 @@ def test_train_resume_export(tmp_path, samples_dir, monkeypatch, capsys):
     with pytest.raises(SystemExit):
         train.main(["--out", str(out), "--export", str(tmp_path / "bad.safetensors"), "--set", "latent=32"])
     assert not (tmp_path / "bad.safetensors").exists()
+    with pytest.raises(SystemExit):  # a misspelt key is refused, not dropped
+        train.main(["--out", str(out), "--export", str(tmp_path / "typo.safetensors"), "--set", "temprature=0.0"])
+    assert "temprature is not a config key" in capsys.readouterr().err
     from model.train import fit
     report = fit.fit_report(out, windows=4)  # train vs val windows of the checkpoint
     assert report["step"] == 5 and all(report[s]["mpjpe"] > 0 for s in ("train", "val"))
