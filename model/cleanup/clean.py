@@ -162,6 +162,12 @@ def _axis_angle(axis: np.ndarray, ang: np.ndarray) -> np.ndarray:
     return np.eye(3) + s * k + (1 - c) * (k @ k)
 
 
+def _arm_spans(off: np.ndarray) -> list[tuple[int, float]]:
+    """(collar joint, collar -> wrist length with the arm straight, less a 0.2 mm margin) of each arm."""
+    return [(skeleton.PARENTS[shoulder], float(np.linalg.norm(off[[shoulder, elbow, wrist]], axis=-1).sum()) - 2e-4)
+            for shoulder, elbow, wrist in ARMS]
+
+
 def _twist_chest(local: np.ndarray, trans: np.ndarray, rest: np.ndarray, targets: np.ndarray, fps: float,
                  max_deg: float = 35.0) -> bool:
     """Where a wrist is out of reach even for a shoulder turned straight at it, twist the chest about its
@@ -174,9 +180,7 @@ def _twist_chest(local: np.ndarray, trans: np.ndarray, rest: np.ndarray, targets
     best = np.zeros(len(local))
     need = np.zeros(len(local), dtype=bool)
     deficit = np.zeros((len(grid), len(local)))
-    for (shoulder, elbow, wrist), k in zip(ARMS, (1, 2)):
-        collar = skeleton.PARENTS[shoulder]
-        span = float(np.linalg.norm(off[shoulder]) + np.linalg.norm(off[elbow]) + np.linalg.norm(off[wrist])) - 2e-4
+    for (collar, span), k in zip(_arm_spans(off), (1, 2)):
         rel = pos[:, collar] - pos[:, _CHEST]
         for i, a in enumerate(grid):
             c = pos[:, _CHEST] + (_axis_angle(axis, np.full(len(local), a)) @ rel[..., None])[..., 0]
@@ -220,11 +224,7 @@ def _lean_chest(local: np.ndarray, trans: np.ndarray, rest: np.ndarray, targets:
     pos, glob = fk_np(local, trans, rest)
     off = _offsets(rest)
     head = pos[:, skeleton.HEAD]
-    spans, collars = [], []
-    for shoulder, elbow, wrist in ARMS:
-        collars.append(skeleton.PARENTS[shoulder])
-        spans.append(float(np.linalg.norm(off[shoulder]) + np.linalg.norm(off[elbow]) + np.linalg.norm(off[wrist]))
-                     - 2e-4)
+    collars, spans = zip(*_arm_spans(off))
     deficit = np.stack([np.linalg.norm(targets[:, 1 + k, :3, 3] - pos[:, c], axis=-1) - spans[k]
                         for k, c in enumerate(collars)])  # (2, N)
     need = deficit.max(axis=0) > 0
