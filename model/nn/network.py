@@ -539,6 +539,8 @@ def build_denoiser(cfg: ModelConfig) -> nn.Module:
 # Switches that only add parameters starting at zero: a network with them computes what one without did
 # (raising `refine` adds blocks after the ones there).
 GROWABLE = {"out_skip": ("skip_out.",), "refine": ("refine.",)}
+# Fields that say how the network is sampled by default, never what it computes.
+SAMPLING_SETTINGS = ("steps", "temperature", "overlap")
 
 
 def grow_state_dict(model: nn.Module, state: dict[str, Tensor], old: ModelConfig, new: ModelConfig) -> None:
@@ -551,14 +553,16 @@ def grow_state_dict(model: nn.Module, state: dict[str, Tensor], old: ModelConfig
                          f"(only switching on or raising {', '.join(GROWABLE)} keeps what they compute)")
     a, b = old.to_dict(), new.to_dict()
     differ = {k for k in b if b[k] != a[k]}
-    grown = tuple(p for k in differ for p in GROWABLE[k])  # `state` fits `old`: strict loading checks the rest
+    grown = tuple(p for k in differ if k in GROWABLE for p in GROWABLE[k])  # `state` fits `old`: strict loading checks the rest
     model.load_state_dict({**{k: v for k, v in model.state_dict().items() if k.startswith(grown)}, **state}, strict=True)
 
 
 def growth_errors(old: ModelConfig, new: ModelConfig) -> list[str]:
-    """The switches in which `new` differs from `old` other than by growing (GROWABLE, switched on or raised)."""
+    """The switches in which `new` differs from `old` other than by growing (GROWABLE, switched on or raised)
+    or by a sampling setting."""
     a, b = old.to_dict(), new.to_dict()
-    return sorted(k for k in b if b[k] != a[k] and (k not in GROWABLE or not b[k] > a[k]))
+    return sorted(k for k in b if b[k] != a[k] and k not in SAMPLING_SETTINGS
+                  and (k not in GROWABLE or not b[k] > a[k]))
 
 
 def count_parameters(model: nn.Module) -> int:

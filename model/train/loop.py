@@ -24,8 +24,8 @@ from tqdm import tqdm
 from ..errors import WeightsError
 from ..nn.diffusion import Diffusion
 from ..nn.ops.cpu_features import bf16_fallback_note
-from ..nn.network import (CONFIGS, GROWABLE, ModelConfig, build_denoiser, config_overrides, count_parameters,
-                          grow_state_dict, growth_errors, named_config)
+from ..nn.network import (CONFIGS, GROWABLE, SAMPLING_SETTINGS, ModelConfig, build_denoiser, config_overrides,
+                          count_parameters, grow_state_dict, growth_errors, named_config)
 from ..nn.weights import LICENCE_NOTE, config_from_info, save_weights
 from ..body.canonical import model_frame, pose_from_model_frame
 
@@ -322,9 +322,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         ap.error(f"--set {e}")
     if args.export:
-        bad = sorted(set(overrides) - set(EXPORT_SETTINGS))
+        bad = sorted(set(overrides) - set(SAMPLING_SETTINGS))
         if bad:
-            ap.error(f"--set with --export takes only the sampling settings {', '.join(EXPORT_SETTINGS)}, got {', '.join(bad)}")
+            ap.error(f"--set with --export takes only the sampling settings {', '.join(SAMPLING_SETTINGS)}, got {', '.join(bad)}")
         try:
             path = export_checkpoint(args.out, args.export, getattr(torch, args.export_dtype), overrides)
         except WeightsError as e:
@@ -537,14 +537,10 @@ def load_run(run_dir: str | Path) -> Run:
     return Run(model, ema, cfg, args, datasets, step, mean, std, history)
 
 
-# config fields an export may change: how the weights are sampled by default, not what they compute
-EXPORT_SETTINGS = ("steps", "temperature", "overlap")
-
-
 def export_checkpoint(run_dir: str | Path, target: str | Path, dtype: torch.dtype = torch.float32,
                       settings: dict | None = None) -> Path:
     """Export a run's latest checkpoint (e.g. while it is still training): raw or EMA, by validation MPJPE;
-    ``settings`` overrides EXPORT_SETTINGS of the stored config (e.g. a temperature chosen on validation)."""
+    ``settings`` overrides SAMPLING_SETTINGS of the stored config (e.g. a temperature chosen on validation)."""
     from ..corpus.dataset import read_splits
     r = load_run(run_dir)
     cfg = dataclasses.replace(r.config, **(settings or {}))

@@ -95,6 +95,9 @@ def test_refine_blocks_start_at_zero_grow_one_by_one_and_learn():
     grown.train()
     grown(x, t, sp).square().mean().backward()
     assert all(b.fc2.weight.grad.abs().sum() > 0 for b in grown.refine)  # each block learns from the first step
+    # a sampling setting may change beside a growth: it is not what the network computes
+    sampled = named_config("mmd_mid_skip", latent=16, refine=4, temperature=0.0, overlap=32)
+    grow_state_dict(build_denoiser(sampled), grown.state_dict(), prev_cfg, sampled)
     with pytest.raises(ValueError, match="differs in refine"):  # fewer blocks drop what the weights compute
         grow_state_dict(build_denoiser(skip_cfg), grown.state_dict(), prev_cfg, skip_cfg)
     with pytest.raises(ValueError, match="refine is an MMD switch"):
