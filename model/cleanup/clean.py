@@ -209,11 +209,6 @@ def _ease(best: np.ndarray, fps: float) -> np.ndarray:
     return np.where((np.linalg.norm(eased, axis=-1) >= size)[:, None], eased, best)
 
 
-def _rotvec_matrix(v: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) rotations from non-zero rotation vectors (N, 3) (axis times angle, radians)."""
-    return _axis_angle(_unit(v), np.linalg.norm(v, axis=-1))
-
-
 def _lean_chest(local: np.ndarray, trans: np.ndarray, rest: np.ndarray, targets: np.ndarray, fps: float,
                 max_deg: float = 15.0) -> bool:
     """Where a wrist is still out of reach after the twist (the arm already points at it: a target far to
@@ -230,23 +225,24 @@ def _lean_chest(local: np.ndarray, trans: np.ndarray, rest: np.ndarray, targets:
     need = deficit.max(axis=0) > 0
     if not need.any():
         return False
-    worst = deficit.argmax(axis=0)
-    rel = pos[np.arange(len(local)), np.array(collars)[worst]] - head  # the worse arm's collar about the head
-    aim = targets[np.arange(len(local)), 1 + worst, :3, 3] - head
-    axis = _unit(np.cross(rel, aim))
+    n = np.flatnonzero(need)  # the search runs on these frames only
+    worst = deficit[:, n].argmax(axis=0)
+    rel = pos[n, np.array(collars)[worst]] - head[n]  # the worse arm's collar about the head
+    axis = _unit(np.cross(rel, targets[n, 1 + worst, :3, 3] - head[n]))
     grid = np.radians(np.linspace(0.0, max_deg, 61))
-    trial = np.zeros((len(grid), len(local)))
+    trial = np.zeros((len(grid), len(n)))
     for i, a in enumerate(grid):
-        rot = _axis_angle(axis, np.full(len(local), a))
+        rot = _axis_angle(axis, np.full(len(n), a))
         for k, c in enumerate(collars):
-            moved = head + (rot @ (pos[:, c] - head)[..., None])[..., 0]
-            trial[i] = np.maximum(trial[i], np.linalg.norm(targets[:, 1 + k, :3, 3] - moved, axis=-1) - spans[k])
+            moved = head[n] + (rot @ (pos[n, c] - head[n])[..., None])[..., 0]
+            trial[i] = np.maximum(trial[i], np.linalg.norm(targets[n, 1 + k, :3, 3] - moved, axis=-1) - spans[k])
     ok = trial <= 0
-    pick = np.where(ok.any(axis=0), np.where(ok, np.arange(len(grid))[:, None], len(grid)).min(axis=0),
-                    trial.argmin(axis=0))
-    lean = _ease(np.where(need[:, None], axis * grid[pick][:, None], 0.0), fps)
+    pick = np.where(ok.any(axis=0), ok.argmax(axis=0), trial.argmin(axis=0))  # the smallest angle that reaches
+    best = np.zeros((len(local), 3))
+    best[n] = axis * grid[pick][:, None]
+    lean = _ease(best, fps)
     f = np.linalg.norm(lean, axis=-1) > 0  # the other frames keep their pose bit for bit
-    rot, chest = _rotvec_matrix(lean[f]), pos[f, _CHEST]
+    rot, chest = _axis_angle(_unit(lean[f]), np.linalg.norm(lean[f], axis=-1)), pos[f, _CHEST]
     local[f, _CHEST] = np.swapaxes(glob[f, skeleton.PARENTS[_CHEST]], -1, -2) @ (rot @ glob[f, _CHEST])
     trans[f] += head[f] - (chest + (rot @ (head[f] - chest)[..., None])[..., 0])  # the head back where it was
     return True

@@ -551,9 +551,8 @@ def grow_state_dict(model: nn.Module, state: dict[str, Tensor], old: ModelConfig
     if bad:
         raise ValueError(f"weights of one network cannot start another that differs in {', '.join(bad)} "
                          f"(only switching on or raising {', '.join(GROWABLE)} keeps what they compute)")
-    a, b = old.to_dict(), new.to_dict()
-    differ = {k for k in b if b[k] != a[k]}
-    grown = tuple(p for k in differ if k in GROWABLE for p in GROWABLE[k])  # `state` fits `old`: strict loading checks the rest
+    grown = tuple(p for k, ps in GROWABLE.items() if getattr(new, k) != getattr(old, k) for p in ps)
+    # `state` fits `old`: strict loading checks the rest
     model.load_state_dict({**{k: v for k, v in model.state_dict().items() if k.startswith(grown)}, **state}, strict=True)
 
 

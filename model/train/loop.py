@@ -400,7 +400,7 @@ def main(argv: list[str] | None = None) -> int:
         step, mean, std, history = load_checkpoint(ckpt_path, model, ema, opt, grown_from)
         elapsed0 = trained_seconds(history)
         print(f"resumed from {ckpt_path} at step {step} ({elapsed0 / 60:.1f} min trained)"
-              + (f", grown by {' '.join(args.set or [])}" if grown_from else ""))
+              + (f", the network changed by --set {' '.join(args.set)}" if grown_from else ""))
     elif init is not None:
         try:  # --set may switch on what only grows the network (GROWABLE), never what changes it
             grow_state_dict(model, init.model.state_dict(), init.config, cfg)
