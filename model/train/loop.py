@@ -236,10 +236,39 @@ def fk_loss(mean: Tensor, std: Tensor, w_pos: float, w_vel: float, w_hand: float
     return aux
 
 
-def make_optimizer(model: torch.nn.Module, lr: float = 1e-3, weight_decay: float = 1e-4) -> torch.optim.AdamW:
+def make_optimizer(model: torch.nn.Module, lr: float = 1e-3, weight_decay: float = 1e-4,
+                   lr_scale: dict[str, float] | None = None) -> torch.optim.AdamW:
     """AdamW over the model's parameters, the fused implementation (one kernel for all tensors: 3-4x faster
-    than the default on this CPU, measured 41 vs 13 ms per mmd_mid step; the same update rule)."""
-    return torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay, fused=True)
+    than the default on this CPU, measured 41 vs 13 ms per mmd_mid step; the same update rule).
+
+    ``lr_scale`` {name prefix: factor}: the parameters under a prefix (the first that matches) form their
+    own group, its rate the schedule's times the factor (``lr_scale`` in the group): e.g. blocks a resume
+    grew (``refine.``) learning at a rate the trained rest would not survive. The first group is the rest.
+    A prefix that names no parameter is a ValueError."""
+    scales = dict(lr_scale or {})
+    groups: dict[str, list] = {"": [], **{k: [] for k in scales}}
+    for name, p in model.named_parameters():
+        groups[next((k for k in scales if name.startswith(k)), "")].append(p)
+    empty = sorted(k for k in scales if not groups[k])
+    if empty:
+        raise ValueError(f"no parameter is named {', '.join(k + '...' for k in empty)}")
+    param_groups = [{"params": ps, "lr_scale": scales.get(k, 1.0)} for k, ps in groups.items() if ps]
+    return torch.optim.AdamW(param_groups, lr=lr, weight_decay=weight_decay, fused=True)
+
+
+def parse_lr_scale(items: list[str]) -> dict[str, float]:
+    """``PREFIX=FACTOR`` strings (--lr-scale) -> {prefix: factor}; a malformed one or a factor <= 0 is a ValueError."""
+    out = {}
+    for item in items:
+        k, sep, v = item.partition("=")
+        try:
+            f = float(v)
+        except ValueError:
+            f = float("nan")
+        if not sep or not k or not f > 0:
+            raise ValueError(f"takes PREFIX=FACTOR with a factor > 0, got {item!r}")
+        out[k] = f
+    return out
 
 
 def train_step(model, opt: torch.optim.Optimizer, diffusion: Diffusion, x0: Tensor, sparse: Tensor,
@@ -300,6 +329,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--share", nargs="*", default=[], metavar="DATASET=FRACTION",
                     help="fraction of the training windows drawn from a dataset (e.g. bandai1=0.33); the others "
                          "share the rest by frames; default: every frame equally likely")
+    ap.add_argument("--lr-scale", nargs="*", default=[], metavar="PREFIX=FACTOR",
+                    help="the parameters whose names start with PREFIX learn at FACTOR times the rate (e.g. "
+                         "refine.=15 for blocks a resume grew); repeat per prefix")
     ap.add_argument("--weight-decay", type=float, default=1e-4)
     ap.add_argument("--ema", type=float, default=0.999)
     ap.add_argument("--steps", type=int, default=200000, help="stop after this many optimiser steps")
@@ -321,6 +353,10 @@ def main(argv: list[str] | None = None) -> int:
         overrides = config_overrides(args.set)
     except ValueError as e:
         ap.error(f"--set {e}")
+    try:
+        lr_scale = parse_lr_scale(args.lr_scale)
+    except ValueError as e:
+        ap.error(f"--lr-scale {e}")
     if args.export:
         bad = sorted(set(overrides) - set(SAMPLING_SETTINGS))
         if bad:
@@ -391,7 +427,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{cfg.arch} ({args.config}): {count_parameters(model) / 1e6:.2f} M parameters on {device}; "
           f"{sampler.num_frames} training frames from {', '.join(datasets)}"
           + (", drawn " + ", ".join(f"{d} {p:.0%}" for d, p in sampler.shares.items()) if sampler.shares else ""))
-    opt = make_optimizer(model, args.lr, args.weight_decay)
+    try:
+        opt = make_optimizer(model, args.lr, args.weight_decay, lr_scale)
+    except ValueError as e:
+        ap.error(f"--lr-scale: {e} in this {args.config} network")
     diffusion = Diffusion()
     history: list = []
     elapsed0 = 0.0
@@ -451,7 +490,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"time budget of {args.minutes} min reached")
                 break
             for group in opt.param_groups:
-                group["lr"] = learning_rate(progress(), step - start_step, args.lr, args.warmup, args.schedule)
+                group["lr"] = group["lr_scale"] * learning_rate(progress(), step - start_step, args.lr,
+                                                                args.warmup, args.schedule)
             sparse, pose, _ = model_frame(cfg.canonical, *sampler.sample())
             x0 = ((pose.to(device) - mean_d) / std_d)
             lv = train_step(model, opt, diffusion, x0, sparse.to(device), g, timesteps=args.timesteps,
@@ -577,7 +617,7 @@ def dataset_windows(data, split: str, datasets, window: int, n: int,
 
 
 RECIPE_KEYS = ("batch", "lr", "schedule", "warmup", "timesteps", "t_spread", "fk_pos", "fk_vel", "fk_hand", "fk_head",
-               "weight_decay", "ema", "config", "set", "init", "bf16", "mirror", "share")
+               "weight_decay", "ema", "config", "set", "init", "bf16", "mirror", "share", "lr_scale")
 
 
 def recipe(args: dict, datasets) -> dict:

@@ -8,7 +8,7 @@ from safetensors.torch import load_file
 from model.corpus import dataset
 from model.train import loop as train
 from model.nn.inference import Reconstructor
-from model.nn.network import ModelConfig
+from model.nn.network import ModelConfig, build_denoiser, named_config
 from model.nn.weights import read_info
 
 
@@ -87,10 +87,15 @@ def test_train_resume_export(tmp_path, samples_dir, monkeypatch, capsys):
     assert (out2 / "config.json").read_text() == before
     assert train.main(more + ["--steps", "9", "--config", "mmd_tiny"]) == 0  # the same network, named: fine
     # a resume may grow the network (refine: per-frame blocks from zero); the run keeps its step, moments, EMA
-    assert train.main(more + ["--steps", "11", "--set", "refine=1"]) == 0
+    # (a prefix naming no parameter of the network is a usage error, before anything is written)
+    with pytest.raises(SystemExit):
+        train.main(more + ["--steps", "11", "--set", "refine=1", "--lr-scale", "refin.=10"])
+    assert read_info(out2 / "final.safetensors")["meta"]["steps"] == 9
+    assert train.main(more + ["--steps", "11", "--set", "refine=1", "--lr-scale", "refine.=10"]) == 0
     info11 = read_info(out2 / "final.safetensors")
     assert info11["config"]["refine"] == 1 and info11["meta"]["steps"] == 11
     assert info11["meta"]["segments"][-1]["recipe"]["set"] == ["refine=1"]
+    assert info11["meta"]["segments"][-1]["recipe"]["lr_scale"] == ["refine.=10"]  # the grown blocks' rate
     ckpt = load_file(str(out2 / "checkpoint.safetensors"))
     assert "ema.refine.0.fc2.weight" in ckpt and "opt.refine.0.fc2.weight.exp_avg" in ckpt
     assert ckpt["model.refine.0.fc2.weight"].abs().sum() > 0  # the new block learnt from its zero start
@@ -132,6 +137,22 @@ def test_segments_of_an_older_history_start_with_the_unrecorded_steps():
                                          {"from_step": 100, "to_step": 150, "recipe": {"lr": 1e-4}},
                                          {"from_step": 150, "to_step": 180, "recipe": {"lr": 5e-5}}]
     assert train.segments([], 0) == [{"from_step": 0, "to_step": 0, "recipe": None}]
+
+
+def test_lr_scale_puts_a_prefix_in_its_own_group_at_its_factor():
+    model = build_denoiser(named_config("mmd_tiny", refine=1))
+    opt = train.make_optimizer(model, 1e-3, 0.0, train.parse_lr_scale(["refine.=10"]))
+    rest, grown = opt.param_groups
+    names = {id(p): n for n, p in model.named_parameters()}
+    assert rest["lr_scale"] == 1.0 and grown["lr_scale"] == 10.0
+    assert {names[id(p)] for p in grown["params"]} == {n for n, _ in model.named_parameters() if n.startswith("refine.")}
+    assert len(rest["params"]) + len(grown["params"]) == len(list(model.parameters()))
+    assert len(train.make_optimizer(model, 1e-3).param_groups) == 1
+    with pytest.raises(ValueError, match="no parameter is named skip_out"):
+        train.make_optimizer(model, 1e-3, lr_scale={"skip_out.": 2.0})
+    for bad in (["refine."], ["refine.=0"], ["=2"], ["refine.=x"]):
+        with pytest.raises(ValueError):
+            train.parse_lr_scale(bad)
 
 
 def test_learning_rate_warms_up_then_decays_to_the_floor():
