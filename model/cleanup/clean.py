@@ -36,7 +36,7 @@ import torch
 from ..body import skeleton
 from ..body.motion import Motion
 from ..errors import OptionError
-from ..geom.rotations_np import rotation_between
+from ..geom.rotations_np import axis_angle_rotation, rotation_between
 
 __all__ = ["CleanupOptions", "CleanupReport", "clean_motion", "cleanup_metrics", "sole_height", "foot_contacts", "fk_np",
            "targets_from_sparse",
@@ -153,15 +153,6 @@ def _reach_towards(pivot: np.ndarray, arm: np.ndarray, aim: np.ndarray, base: np
 _CHEST = 9  # spine3
 
 
-def _axis_angle(axis: np.ndarray, ang: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) rotations by ``ang`` (N,) radians about unit ``axis`` (N, 3) (Rodrigues)."""
-    k = np.zeros(axis.shape[:-1] + (3, 3))
-    k[..., 0, 1], k[..., 0, 2], k[..., 1, 2] = -axis[..., 2], axis[..., 1], -axis[..., 0]
-    k[..., 1, 0], k[..., 2, 0], k[..., 2, 1] = axis[..., 2], -axis[..., 1], axis[..., 0]
-    s, c = np.sin(ang)[..., None, None], np.cos(ang)[..., None, None]
-    return np.eye(3) + s * k + (1 - c) * (k @ k)
-
-
 def _arm_spans(off: np.ndarray) -> list[tuple[int, float]]:
     """(collar joint, collar -> wrist length with the arm straight, less a 0.2 mm margin) of each arm."""
     return [(skeleton.PARENTS[shoulder], float(np.linalg.norm(off[[shoulder, elbow, wrist]], axis=-1).sum()) - 2e-4)
@@ -174,27 +165,29 @@ def _twist_chest(local: np.ndarray, trans: np.ndarray, rest: np.ndarray, targets
     own up axis (which leaves the neck and head nearly in place) by the smallest angle up to ``max_deg``
     that brings both wrists within reach, eased in and out over 0.2 s. Returns whether anything moved."""
     pos, glob = fk_np(local, trans, rest)
-    off = _offsets(rest)
-    axis = _unit(glob[:, _CHEST] @ np.array([0.0, 1.0, 0.0]))
-    grid = np.radians(np.linspace(-max_deg, max_deg, 57))
-    best = np.zeros(len(local))
-    need = np.zeros(len(local), dtype=bool)
-    deficit = np.zeros((len(grid), len(local)))
-    for (collar, span), k in zip(_arm_spans(off), (1, 2)):
-        rel = pos[:, collar] - pos[:, _CHEST]
-        for i, a in enumerate(grid):
-            c = pos[:, _CHEST] + (_axis_angle(axis, np.full(len(local), a)) @ rel[..., None])[..., 0]
-            deficit[i] = np.maximum(deficit[i], np.linalg.norm(targets[:, k, :3, 3] - c, axis=-1) - span)
-    i0 = len(grid) // 2
-    need = deficit[i0] > 0
+    spans = _arm_spans(_offsets(rest))
+    need = np.max([np.linalg.norm(targets[:, k, :3, 3] - pos[:, collar], axis=-1) - span
+                   for (collar, span), k in zip(spans, (1, 2))], axis=0) > 0
     if not need.any():
         return False
+    n = np.flatnonzero(need)  # the search runs on these frames only
+    axis = _unit(glob[n, _CHEST] @ np.array([0.0, 1.0, 0.0]))
+    grid = np.radians(np.linspace(-max_deg, max_deg, 57))
+    deficit = np.full((len(grid), len(n)), -np.inf)
+    for i, a in enumerate(grid):
+        rot = axis_angle_rotation(axis, np.full(len(n), a))
+        for (collar, span), k in zip(spans, (1, 2)):
+            c = pos[n, _CHEST] + (rot @ (pos[n, collar] - pos[n, _CHEST])[..., None])[..., 0]
+            deficit[i] = np.maximum(deficit[i], np.linalg.norm(targets[n, k, :3, 3] - c, axis=-1) - span)
     ok = deficit <= 0
     cost = np.where(ok, np.abs(grid)[:, None], np.inf)
     pick = np.where(ok.any(axis=0), cost.argmin(axis=0), deficit.argmin(axis=0))
-    ang = _ease(np.where(need, grid[pick], 0.0)[:, None], fps)[:, 0]
+    best = np.zeros(len(local))
+    best[n] = grid[pick]
+    ang = _ease(best[:, None], fps)[:, 0]
     f = ang != 0  # the other frames keep their pose bit for bit
-    g = _axis_angle(axis[f], ang[f]) @ glob[f, _CHEST]
+    up = _unit(glob[f, _CHEST] @ np.array([0.0, 1.0, 0.0]))
+    g = axis_angle_rotation(up, ang[f]) @ glob[f, _CHEST]
     local[f, _CHEST] = np.swapaxes(glob[f, skeleton.PARENTS[_CHEST]], -1, -2) @ g
     return True
 
@@ -232,7 +225,7 @@ def _lean_chest(local: np.ndarray, trans: np.ndarray, rest: np.ndarray, targets:
     grid = np.radians(np.linspace(0.0, max_deg, 61))
     trial = np.zeros((len(grid), len(n)))
     for i, a in enumerate(grid):
-        rot = _axis_angle(axis, np.full(len(n), a))
+        rot = axis_angle_rotation(axis, np.full(len(n), a))
         for k, c in enumerate(collars):
             moved = head[n] + (rot @ (pos[n, c] - head[n])[..., None])[..., 0]
             trial[i] = np.maximum(trial[i], np.linalg.norm(targets[n, 1 + k, :3, 3] - moved, axis=-1) - spans[k])
@@ -242,7 +235,7 @@ def _lean_chest(local: np.ndarray, trans: np.ndarray, rest: np.ndarray, targets:
     best[n] = axis * grid[pick][:, None]
     lean = _ease(best, fps)
     f = np.linalg.norm(lean, axis=-1) > 0  # the other frames keep their pose bit for bit
-    rot, chest = _axis_angle(_unit(lean[f]), np.linalg.norm(lean[f], axis=-1)), pos[f, _CHEST]
+    rot, chest = axis_angle_rotation(_unit(lean[f]), np.linalg.norm(lean[f], axis=-1)), pos[f, _CHEST]
     local[f, _CHEST] = np.swapaxes(glob[f, skeleton.PARENTS[_CHEST]], -1, -2) @ (rot @ glob[f, _CHEST])
     trans[f] += head[f] - (chest + (rot @ (head[f] - chest)[..., None])[..., 0])  # the head back where it was
     return True
@@ -274,7 +267,7 @@ def _solve_chain(local: np.ndarray, glob: np.ndarray, pos: np.ndarray, chain: tu
     normal = _unit(normal)
     phi = np.arccos(np.clip(np.sum(_unit(a - b) * _unit(c - b), axis=-1), -1.0, 1.0))  # the joint's inner angle
     phi_new = np.arccos(np.clip((l1 ** 2 + l2 ** 2 - d ** 2) / (2 * l1 * l2), -1.0, 1.0))
-    flex = _axis_angle(normal, phi_new - phi)
+    flex = axis_angle_rotation(normal, phi_new - phi)
     g1 = flex @ glob[sel, j1]
     c_new = b + (flex @ (c - b)[..., None])[..., 0]
     swing = rotation_between(c_new - a, t - a)

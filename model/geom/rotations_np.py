@@ -98,6 +98,13 @@ def _skew(v: np.ndarray) -> np.ndarray:
     return out
 
 
+def axis_angle_rotation(axis: np.ndarray, rad: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotations by ``rad`` (...) radians about the unit ``axis`` (..., 3) (Rodrigues)."""
+    k = _skew(np.asarray(axis, dtype=np.float64))
+    s, c = np.sin(rad)[..., None, None], np.cos(rad)[..., None, None]
+    return np.eye(3) + s * k + (1.0 - c) * (k @ k)
+
+
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """(..., 4) wxyz (normalised here) -> (..., 3, 3)."""
     q = np.asarray(q, dtype=np.float64)

@@ -227,3 +227,18 @@ print("ok")
 def test_numpy_modules_import_without_torch():
     res = subprocess.run([sys.executable, "-c", NO_TORCH], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert res.returncode == 0 and res.stdout.strip() == "ok", res.stderr
+
+
+def test_axis_angle_rotation_agrees_with_torch_and_is_batched():
+    rng = np.random.default_rng(3)
+    axis = rng.normal(size=(5, 4, 3))
+    axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
+    rad = rng.uniform(-np.pi, np.pi, size=(5, 4))
+    m = N.axis_angle_rotation(axis, rad)
+    assert m.shape == (5, 4, 3, 3)
+    ref = R.axis_angle_to_matrix(torch.from_numpy(axis * rad[..., None])).numpy()
+    np.testing.assert_allclose(m, ref, atol=1e-12)
+    np.testing.assert_array_equal(N.axis_angle_rotation(axis[0], np.zeros(4)), np.broadcast_to(np.eye(3), (4, 3, 3)))
+    # a quarter turn about +z takes +x to +y (right-handed)
+    np.testing.assert_allclose(N.axis_angle_rotation(np.array([0.0, 0.0, 1.0]), np.array(np.pi / 2)) @ [1.0, 0, 0],
+                               [0.0, 1.0, 0.0], atol=1e-15)
