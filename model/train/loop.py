@@ -92,8 +92,19 @@ def checkpoint_config(path: str | Path) -> ModelConfig:
 
 
 def cfg_name(cfg: ModelConfig) -> str:
-    """The name in CONFIGS that builds exactly this network, else its arch (mmd, agrol): for logs and recipes."""
-    return next((n for n in CONFIGS if named_config(n) == cfg), cfg.arch)
+    """The name in CONFIGS that builds exactly this network, else the nearest name of its arch with the
+    --set overrides that build it (e.g. ``mmd_mid_skip --set canonical=true``): for logs and recipes."""
+    exact = next((n for n in CONFIGS if named_config(n) == cfg), None)
+    if exact:
+        return exact
+    have = cfg.to_dict()
+
+    def diff(name: str) -> list[str]:
+        base = named_config(name).to_dict()
+        return [f"{k}={json.dumps(v)}" for k, v in have.items() if v != base[k]]
+
+    near = min((n for n in CONFIGS if named_config(n).arch == cfg.arch), key=lambda n: len(diff(n)), default=None)
+    return f"{near} --set {' '.join(diff(near))}" if near else cfg.arch
 
 
 def load_checkpoint(path: Path, model, ema: EMA, opt: torch.optim.Optimizer, grown_from: ModelConfig | None = None):

@@ -155,6 +155,15 @@ def test_lr_scale_puts_a_prefix_in_its_own_group_at_its_factor():
             train.parse_lr_scale(bad)
 
 
+def test_cfg_name_is_the_name_or_the_nearest_name_with_the_overrides_that_build_it():
+    assert train.cfg_name(named_config("mmd_mid_skip")) == "mmd_mid_skip"
+    cfg = named_config("mmd_mid_skip", canonical=True, overlap=32)
+    name = train.cfg_name(cfg)
+    assert name.startswith("mmd_mid_skip --set ")  # a resumed canonical run is no longer just "mmd"
+    base, _, sets = name.partition(" --set ")
+    assert named_config(base, **train.config_overrides(sets.split())) == cfg  # it rebuilds exactly this network
+
+
 def test_learning_rate_warms_up_then_decays_to_the_floor():
     lr = train.learning_rate
     assert lr(0.0, 0, 1e-3, 100, "cosine") == pytest.approx(1e-5)          # step 1 of 100 warm-up steps
