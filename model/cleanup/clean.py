@@ -171,7 +171,8 @@ def _twist_chest(local: np.ndarray, trans: np.ndarray, rest: np.ndarray, targets
     if not need.any():
         return False
     n = np.flatnonzero(need)  # the search runs on these frames only
-    axis = _unit(glob[n, _CHEST] @ np.array([0.0, 1.0, 0.0]))
+    up = _unit(glob[:, _CHEST] @ np.array([0.0, 1.0, 0.0]))  # the chest's own up axis, each frame
+    axis = up[n]
     grid = np.radians(np.linspace(-max_deg, max_deg, 57))
     deficit = np.full((len(grid), len(n)), -np.inf)
     for i, a in enumerate(grid):
@@ -186,8 +187,7 @@ def _twist_chest(local: np.ndarray, trans: np.ndarray, rest: np.ndarray, targets
     best[n] = grid[pick]
     ang = _ease(best[:, None], fps)[:, 0]
     f = ang != 0  # the other frames keep their pose bit for bit
-    up = _unit(glob[f, _CHEST] @ np.array([0.0, 1.0, 0.0]))
-    g = axis_angle_rotation(up, ang[f]) @ glob[f, _CHEST]
+    g = axis_angle_rotation(up[f], ang[f]) @ glob[f, _CHEST]
     local[f, _CHEST] = np.swapaxes(glob[f, skeleton.PARENTS[_CHEST]], -1, -2) @ g
     return True
 

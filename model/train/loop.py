@@ -267,18 +267,27 @@ def make_optimizer(model: torch.nn.Module, lr: float = 1e-3, weight_decay: float
     return torch.optim.AdamW(param_groups, lr=lr, weight_decay=weight_decay, fused=True)
 
 
-def parse_lr_scale(items: list[str]) -> dict[str, float]:
-    """``PREFIX=FACTOR`` strings (--lr-scale) -> {prefix: factor}; a malformed one or a factor <= 0 is a ValueError."""
+def key_floats(items: list[str]) -> dict[str, float]:
+    """``KEY=NUMBER`` strings (--share, --lr-scale) -> {key: number}; a malformed one is a ValueError naming it."""
     out = {}
     for item in items:
         k, sep, v = item.partition("=")
         try:
-            f = float(v)
+            out[k] = float(v) if sep and k else float("")
         except ValueError:
-            f = float("nan")
-        if not sep or not k or not f > 0:
-            raise ValueError(f"takes PREFIX=FACTOR with a factor > 0, got {item!r}")
-        out[k] = f
+            raise ValueError(item) from None
+    return out
+
+
+def parse_lr_scale(items: list[str]) -> dict[str, float]:
+    """``PREFIX=FACTOR`` strings (--lr-scale) -> {prefix: factor}; a malformed one or a factor <= 0 is a ValueError."""
+    try:
+        out = key_floats(items)
+    except ValueError as e:
+        raise ValueError(f"takes PREFIX=FACTOR with a factor > 0, got {str(e)!r}") from None
+    bad = [f"{k}={v:g}" for k, v in out.items() if not v > 0]
+    if bad:
+        raise ValueError(f"takes PREFIX=FACTOR with a factor > 0, got {bad[0]!r}")
     return out
 
 
@@ -392,7 +401,7 @@ def main(argv: list[str] | None = None) -> int:
         args.bf16 = False
     datasets = [d.strip() for d in args.datasets.split(",") if d.strip()]
     try:
-        shares = {k: float(v) for k, _, v in (kv.partition("=") for kv in args.share)}
+        shares = key_floats(args.share)
     except ValueError:
         ap.error(f"--share takes DATASET=FRACTION, got {' '.join(args.share)}")
     out = Path(args.out)
@@ -500,9 +509,9 @@ def main(argv: list[str] | None = None) -> int:
             if args.minutes is not None and time.time() - t0 > args.minutes * 60:
                 print(f"time budget of {args.minutes} min reached")
                 break
+            rate = learning_rate(progress(), step - start_step, args.lr, args.warmup, args.schedule)
             for group in opt.param_groups:
-                group["lr"] = group["lr_scale"] * learning_rate(progress(), step - start_step, args.lr,
-                                                                args.warmup, args.schedule)
+                group["lr"] = group["lr_scale"] * rate
             sparse, pose, _ = model_frame(cfg.canonical, *sampler.sample())
             x0 = ((pose.to(device) - mean_d) / std_d)
             lv = train_step(model, opt, diffusion, x0, sparse.to(device), g, timesteps=args.timesteps,
