@@ -252,16 +252,22 @@ class WindowSampler:
     learn one handedness only). `shares` (e.g. {"bandai1": 0.33}) draws that fraction of the windows from
     each named dataset, uniformly over its starts; datasets it does not name share the rest in proportion to
     their starts (a small dataset is otherwise seen as rarely as it is small: Bandai-1 is 7 % of the frames).
+    `take_balance` B in [0, 1] spreads a dataset's windows over its takes in proportion to starts ** (1 - B):
+    0 every start equally likely (long takes dominate), 1 every take equally likely, as the evaluation's
+    MPJPE weighs them (a mean over takes: a 50-start dash counts as much as a 3,700-start dance).
     Iterating yields one epoch (len(self) batches).
     """
 
     def __init__(self, cache_dir: str | Path, split: str | Path | Sequence[str] = "train", window: int = 96,
                  batch: int = 64, seed: int = 0, augment: bool = True, splits_dir: str | Path | None = None,
-                 shift_range: float = 1.0, mirror: float = 0.0, shares: Mapping[str, float] | None = None) -> None:
+                 shift_range: float = 1.0, mirror: float = 0.0, shares: Mapping[str, float] | None = None,
+                 take_balance: float = 0.0) -> None:
         if window < 1 or batch < 1:
             raise ValueError(f"window and batch must be positive, got window={window}, batch={batch}")
         if not 0.0 <= mirror <= 1.0:
             raise ValueError(f"mirror must be a probability in 0..1, got {mirror}")
+        if not 0.0 <= take_balance <= 1.0:
+            raise ValueError(f"take_balance must be in 0..1, got {take_balance}")
         self.window, self.batch, self.augment, self.shift_range = window, batch, augment, float(shift_range)
         self.mirror = float(mirror)
         stems = read_split(split, splits_dir)
@@ -297,6 +303,10 @@ class WindowSampler:
         self.shares: dict[str, float] | None = None
         if shares:
             self._set_shares(dict(shares), [np.full(len(st), i) for i, st in enumerate(starts)])
+        self.take_balance = float(take_balance)
+        self._take_prob: Tensor | None = None
+        if take_balance > 0:
+            self._set_take_balance(np.array([st[0] for st in starts]), np.array([len(st) for st in starts]))
 
     def _set_shares(self, shares: dict[str, float], take_of_start: list[np.ndarray]) -> None:
         """Group the starts by dataset (sorted, with offsets) and fix each group's probability."""
@@ -322,6 +332,16 @@ class WindowSampler:
         self._group_prob = torch.tensor(prob, dtype=torch.float64)
         self.shares = {d: float(p) for d, p in zip(found, prob)}
 
+    def _set_take_balance(self, first: np.ndarray, count: np.ndarray) -> None:
+        """Each take's probability: its dataset's share (--share, else the dataset's fraction of the starts)
+        split over the dataset's takes in proportion to count ** (1 - take_balance)."""
+        names = np.array([dataset_of(stem) for stem in self.stems])
+        share = self.shares or {d: float(count[names == d].sum() / count.sum()) for d in sorted(set(names))}
+        w = count.astype(np.float64) ** (1.0 - self.take_balance)
+        prob = np.array([share[d] * w[i] / w[names == d].sum() for i, d in enumerate(names)])
+        self._take_prob = torch.from_numpy(prob)
+        self._take_first, self._take_count = torch.from_numpy(first), torch.from_numpy(count)
+
     @property
     def num_frames(self) -> int:
         return int(self.sparse.shape[0])
@@ -331,13 +351,19 @@ class WindowSampler:
 
     def sample(self) -> tuple[Tensor, Tensor]:
         """One batch (sparse (B, W, 54), pose6d (B, W, 132))."""
-        if self.shares is None:
+        if self._take_prob is not None:  # a take by its probability, then a start of it uniformly
+            t = torch.multinomial(self._take_prob, self.batch, replacement=True, generator=self.generator)
+            u = torch.rand(self.batch, generator=self.generator, dtype=torch.float64)
+            first = self._take_first[t] + (u * self._take_count[t]).long().clamp_max(self._take_count[t] - 1)
+        elif self.shares is None:
             pick = torch.randint(0, self.starts.numel(), (self.batch,), generator=self.generator)
         else:  # a dataset by its share, then a start of it uniformly
             g = torch.multinomial(self._group_prob, self.batch, replacement=True, generator=self.generator)
             u = torch.rand(self.batch, generator=self.generator, dtype=torch.float64)
             pick = self._group_offset[g] + (u * self._group_count[g]).long().clamp_max(self._group_count[g] - 1)
-        idx = self.starts[pick][:, None] + self._steps[None, :]
+        if self._take_prob is None:
+            first = self.starts[pick]
+        idx = first[:, None] + self._steps[None, :]
         sparse, pose = self.sparse[idx], self.pose6d[idx]
         if self.augment and self.mirror > 0:  # (no draw when off: the stream of earlier runs is kept)
             flip = torch.rand(self.batch, generator=self.generator) < self.mirror

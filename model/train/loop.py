@@ -349,6 +349,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--share", nargs="*", default=[], metavar="DATASET=FRACTION",
                     help="fraction of the training windows drawn from a dataset (e.g. bandai1=0.33); the others "
                          "share the rest by frames; default: every frame equally likely")
+    ap.add_argument("--take-balance", type=float, default=0.0, metavar="B",
+                    help="spread each dataset's windows over its takes by starts ** (1 - B): 0 every window "
+                         "start equally likely, 1 every take equally likely (the evaluation's mean over takes)")
     ap.add_argument("--lr-scale", nargs="*", default=[], metavar="PREFIX=FACTOR",
                     help="the parameters whose names start with PREFIX learn at FACTOR times the rate (e.g. "
                          "refine.=15 for blocks a resume grew); repeat per prefix")
@@ -431,8 +434,9 @@ def main(argv: list[str] | None = None) -> int:
     torch.manual_seed(args.seed)
     try:
         sampler = WindowSampler(args.data, read_splits("train", datasets), window=cfg.window, batch=args.batch,
-                                seed=args.seed, augment=True, mirror=args.mirror, shares=shares or None)
-    except ValueError as e:  # --share / --mirror out of range, no cached take: one line, no traceback
+                                seed=args.seed, augment=True, mirror=args.mirror, shares=shares or None,
+                                take_balance=args.take_balance)
+    except ValueError as e:  # --share / --mirror / --take-balance out of range, no cached take: one line
         ap.error(str(e))
     val_sampler = WindowSampler(args.data, read_splits("val", datasets), window=cfg.window, batch=args.batch,
                                 seed=99, augment=False)
@@ -446,7 +450,8 @@ def main(argv: list[str] | None = None) -> int:
     model = build_denoiser(cfg).to(device)
     print(f"{cfg.arch} ({args.config}): {count_parameters(model) / 1e6:.2f} M parameters on {device}; "
           f"{sampler.num_frames} training frames from {', '.join(datasets)}"
-          + (", drawn " + ", ".join(f"{d} {p:.0%}" for d, p in sampler.shares.items()) if sampler.shares else ""))
+          + (", drawn " + ", ".join(f"{d} {p:.0%}" for d, p in sampler.shares.items()) if sampler.shares else "")
+          + (f", take balance {sampler.take_balance:g}" if sampler.take_balance else ""))
     try:
         opt = make_optimizer(model, args.lr, args.weight_decay, lr_scale)
     except ValueError as e:
@@ -637,7 +642,8 @@ def dataset_windows(data, split: str, datasets, window: int, n: int,
 
 
 RECIPE_KEYS = ("batch", "lr", "schedule", "warmup", "timesteps", "t_spread", "fk_pos", "fk_vel", "fk_hand", "fk_head",
-               "weight_decay", "ema", "config", "set", "init", "bf16", "mirror", "share", "lr_scale")
+               "weight_decay", "ema", "config", "set", "init", "bf16", "mirror", "share", "lr_scale",
+               "take_balance")
 
 
 def recipe(args: dict, datasets) -> dict:

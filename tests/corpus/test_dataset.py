@@ -173,6 +173,38 @@ def test_dataset_shares_draw_that_fraction_of_the_windows(cache, tmp_path):
             D.WindowSampler(mixed, stems, window=96, shares=bad)
 
 
+def test_take_balance_spreads_a_dataset_over_its_takes(cache, tmp_path):
+    _, out, _ = cache
+    mixed = tmp_path / "cache"
+    shutil.copytree(out, mixed)
+    with np.load(mixed / "takes" / f"{TAKES[1]}.npz", allow_pickle=False) as z:  # a copy told apart by its values
+        arrays = {k: z[k] for k in z.files}
+    arrays["sparse"] = arrays["sparse"] + 5.0
+    np.savez(mixed / "takes" / "dataset-1_run_active_001.npz", **arrays)
+    stems = [*TAKES, "dataset-1_run_active_001"]  # Bandai-2: 450 + 40 starts; Bandai-1: 40
+
+    def take_fractions(s):
+        sp, _ = s.sample()
+        row = torch.cdist(sp[:, 0], s.sparse).argmin(1)
+        assert torch.equal(s.sparse[row], sp[:, 0])
+        assert row.max() <= 545 + 135 + 135 - 96 and not ((row > 545 - 96) & (row < 545)).any()  # whole windows
+        return [float(m.double().mean()) for m in (row < 545, (row >= 545) & (row < 680), row >= 680)]
+
+    plain = D.WindowSampler(mixed, stems, window=96, batch=3000, seed=3, augment=False)
+    off = D.WindowSampler(mixed, stems, window=96, batch=3000, seed=3, augment=False, take_balance=0.0)
+    assert all(torch.equal(a, b) for a, b in zip(plain.sample(), off.sample()))  # 0: today's stream
+    for balance, shares, want in ((1.0, None, (0.5 * 490 / 530, 0.5 * 490 / 530, 40 / 530)),
+                                  (1.0, {"bandai1": 0.4}, (0.3, 0.3, 0.4)),
+                                  (0.5, {"bandai1": 0.4}, (0.6 * 450 ** 0.5 / (450 ** 0.5 + 40 ** 0.5),
+                                                           0.6 * 40 ** 0.5 / (450 ** 0.5 + 40 ** 0.5), 0.4))):
+        s = D.WindowSampler(mixed, stems, window=96, batch=3000, seed=3, augment=False, shares=shares,
+                            take_balance=balance)
+        got = take_fractions(s)
+        assert all(abs(g - w) < 0.035 for g, w in zip(got, want)), (balance, shares, got, want)
+    with pytest.raises(ValueError, match="take_balance"):
+        D.WindowSampler(mixed, stems, window=96, take_balance=1.5)
+
+
 def test_load_split_motions(cache, tmp_path):
     _, out, _ = cache
     split = tmp_path / "mine.txt"

@@ -85,7 +85,10 @@ def test_train_resume_export(tmp_path, samples_dir, monkeypatch, capsys):
         with pytest.raises(SystemExit):
             train.main(more + ["--steps", "9", *other])
     assert (out2 / "config.json").read_text() == before
-    assert train.main(more + ["--steps", "9", "--config", "mmd_tiny"]) == 0  # the same network, named: fine
+    with pytest.raises(SystemExit):  # a take balance outside 0..1: a usage error
+        train.main(more + ["--steps", "9", "--take-balance", "1.5"])
+    assert train.main(more + ["--steps", "9", "--config", "mmd_tiny", "--take-balance", "1"]) == 0  # (named: fine)
+    assert read_info(out2 / "final.safetensors")["meta"]["segments"][-1]["recipe"]["take_balance"] == 1.0
     # a resume may grow the network (refine: per-frame blocks from zero); the run keeps its step, moments, EMA
     # (a prefix naming no parameter of the network is a usage error, before anything is written)
     with pytest.raises(SystemExit):
