@@ -245,7 +245,8 @@ class WindowSampler:
     Each batch is (sparse (B, window, 54), pose6d (B, window, 132)) float32. Window starts are drawn
     uniformly (with replacement) over every start that fits inside a take, so every frame of the
     split is equally likely to be sampled except within `window` frames of a take's ends; takes
-    shorter than `window` are skipped (counted in `skipped_short`). With `augment`, each window gets
+    shorter than `window` are skipped (listed in `skipped_short`), or with `pad_short` held at their first frame
+    to one window, as inference pads a short recording (listed in `padded_short`). With `augment`, each window gets
     a random yaw about world Z in [0, 2 pi) and a random horizontal shift in [-shift_range,
     shift_range]^2 metres (see `body.canonical.turn_windows`), and with probability `mirror` it is first
     mirrored left-right (`body.mirror`: the same motion performed by the mirrored body, so a model cannot
@@ -261,7 +262,7 @@ class WindowSampler:
     def __init__(self, cache_dir: str | Path, split: str | Path | Sequence[str] = "train", window: int = 96,
                  batch: int = 64, seed: int = 0, augment: bool = True, splits_dir: str | Path | None = None,
                  shift_range: float = 1.0, mirror: float = 0.0, shares: Mapping[str, float] | None = None,
-                 take_balance: float = 0.0) -> None:
+                 take_balance: float = 0.0, pad_short: bool = False) -> None:
         if window < 1 or batch < 1:
             raise ValueError(f"window and batch must be positive, got window={window}, batch={batch}")
         if not 0.0 <= mirror <= 1.0:
@@ -274,6 +275,7 @@ class WindowSampler:
         sparse, pose, starts = [], [], []
         self.missing: list[str] = []
         self.skipped_short: list[str] = []
+        self.padded_short: list[str] = []
         self.stems: list[str] = []
         offset = 0
         for stem in stems:
@@ -284,7 +286,11 @@ class WindowSampler:
             with np.load(p, allow_pickle=False) as z:
                 s, q = z["sparse"], z["pose6d"]
             n = s.shape[0]
-            if n < window:
+            if n < window and pad_short:  # as Reconstructor.run pads a short recording: its first frame held
+                s, q = (np.concatenate([a[:1].repeat(window - n, axis=0), a]) for a in (s, q))
+                self.padded_short.append(stem)
+                n = window
+            elif n < window:
                 self.skipped_short.append(stem)
                 continue
             sparse.append(s)

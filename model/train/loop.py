@@ -352,6 +352,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--take-balance", type=float, default=0.0, metavar="B",
                     help="spread each dataset's windows over its takes by starts ** (1 - B): 0 every window "
                          "start equally likely, 1 every take equally likely (the evaluation's mean over takes)")
+    ap.add_argument("--pad-short", action="store_true",
+                    help="train on takes shorter than a window too, held at their first frame as inference pads a "
+                         "short recording (default: skipped; 206 of Bandai-2's 2,320 training takes)")
     ap.add_argument("--lr-scale", nargs="*", default=[], metavar="PREFIX=FACTOR",
                     help="the parameters whose names start with PREFIX learn at FACTOR times the rate (e.g. "
                          "refine.=15 for blocks a resume grew); repeat per prefix")
@@ -435,7 +438,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         sampler = WindowSampler(args.data, read_splits("train", datasets), window=cfg.window, batch=args.batch,
                                 seed=args.seed, augment=True, mirror=args.mirror, shares=shares or None,
-                                take_balance=args.take_balance)
+                                take_balance=args.take_balance, pad_short=args.pad_short)
     except ValueError as e:  # --share / --mirror / --take-balance out of range, no cached take: one line
         ap.error(str(e))
     val_sampler = WindowSampler(args.data, read_splits("val", datasets), window=cfg.window, batch=args.batch,
@@ -451,7 +454,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{cfg.arch} ({args.config}): {count_parameters(model) / 1e6:.2f} M parameters on {device}; "
           f"{sampler.num_frames} training frames from {', '.join(datasets)}"
           + (", drawn " + ", ".join(f"{d} {p:.0%}" for d, p in sampler.shares.items()) if sampler.shares else "")
-          + (f", take balance {sampler.take_balance:g}" if sampler.take_balance else ""))
+          + (f", take balance {sampler.take_balance:g}" if sampler.take_balance else "")
+          + (f", {len(sampler.padded_short)} short takes padded" if sampler.padded_short else ""))
     try:
         opt = make_optimizer(model, args.lr, args.weight_decay, lr_scale)
     except ValueError as e:
@@ -643,7 +647,7 @@ def dataset_windows(data, split: str, datasets, window: int, n: int,
 
 RECIPE_KEYS = ("batch", "lr", "schedule", "warmup", "timesteps", "t_spread", "fk_pos", "fk_vel", "fk_hand", "fk_head",
                "weight_decay", "ema", "config", "set", "init", "bf16", "mirror", "share", "lr_scale",
-               "take_balance")
+               "take_balance", "pad_short")
 
 
 def recipe(args: dict, datasets) -> dict:

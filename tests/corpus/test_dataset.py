@@ -205,6 +205,26 @@ def test_take_balance_spreads_a_dataset_over_its_takes(cache, tmp_path):
         D.WindowSampler(mixed, stems, window=96, take_balance=1.5)
 
 
+def test_pad_short_holds_a_short_take_at_its_first_frame_as_inference_does(cache, tmp_path):
+    _, out, _ = cache
+    short = tmp_path / "cache"
+    shutil.copytree(out, short)
+    with np.load(short / "takes" / f"{TAKES[1]}.npz", allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays = {k: (v[:60] if k in ("sparse", "pose6d", "trans") else v) for k, v in arrays.items()}
+    np.savez(short / "takes" / "dataset-2_run_short_001.npz", **arrays)
+    stems = [TAKES[0], "dataset-2_run_short_001"]
+    skip = D.WindowSampler(short, stems, window=96, batch=8, seed=3, augment=False)
+    assert skip.skipped_short == ["dataset-2_run_short_001"] and skip.padded_short == []
+    pad = D.WindowSampler(short, stems, window=96, batch=8, seed=3, augment=False, pad_short=True)
+    assert pad.padded_short == ["dataset-2_run_short_001"] and pad.skipped_short == []
+    assert pad.num_frames == skip.num_frames + 96 and int(pad.starts.numel()) == int(skip.starts.numel()) + 1
+    tail_sparse, tail_pose = pad.sparse[-96:], pad.pose6d[-96:]  # the short take: 36 held frames, then its 60
+    assert torch.equal(tail_sparse[36:], torch.from_numpy(arrays["sparse"]))
+    assert torch.equal(tail_sparse[:36], tail_sparse[36:37].expand(36, -1))
+    assert torch.equal(tail_pose[:36], tail_pose[36:37].expand(36, -1))
+
+
 def test_load_split_motions(cache, tmp_path):
     _, out, _ = cache
     split = tmp_path / "mine.txt"
