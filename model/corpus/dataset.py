@@ -362,12 +362,11 @@ class WindowSampler:
             u = torch.rand(self.batch, generator=self.generator, dtype=torch.float64)
             first = self._take_first[t] + (u * self._take_count[t]).long().clamp_max(self._take_count[t] - 1)
         elif self.shares is None:
-            pick = torch.randint(0, self.starts.numel(), (self.batch,), generator=self.generator)
+            first = self.starts[torch.randint(0, self.starts.numel(), (self.batch,), generator=self.generator)]
         else:  # a dataset by its share, then a start of it uniformly
             g = torch.multinomial(self._group_prob, self.batch, replacement=True, generator=self.generator)
             u = torch.rand(self.batch, generator=self.generator, dtype=torch.float64)
             pick = self._group_offset[g] + (u * self._group_count[g]).long().clamp_max(self._group_count[g] - 1)
-        if self._take_prob is None:
             first = self.starts[pick]
         idx = first[:, None] + self._steps[None, :]
         sparse, pose = self.sparse[idx], self.pose6d[idx]

@@ -273,7 +273,9 @@ def key_floats(items: list[str]) -> dict[str, float]:
     for item in items:
         k, sep, v = item.partition("=")
         try:
-            out[k] = float(v) if sep and k else float("")
+            if not (sep and k):
+                raise ValueError
+            out[k] = float(v)
         except ValueError:
             raise ValueError(item) from None
     return out
