@@ -29,7 +29,7 @@ import torch
 
 from ..errors import InputError, OptionError
 from ..body import features
-from . import metrics
+from . import groups, metrics
 from ..body import skeleton
 from ..body.motion import Motion
 
@@ -345,6 +345,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="folder for fitted baselines (<name>.npz): loaded when present, written otherwise")
     p.add_argument("--limit", type=int, default=None, help="evaluate only the first N takes")
     p.add_argument("--per-sequence", action="store_true", help="also print every take's MPJPE / jitter")
+    p.add_argument("--group", action="append", default=[], choices=list(groups.GROUP_KEYS), metavar="KEY",
+                   help="also print means per group of Bandai takes: content (action), style, pair, or seen "
+                        "(whether the take's (action, style) pair is in the training split); repeatable; "
+                        "--json then carries them under 'groups'")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -395,8 +399,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.per_sequence:
             for t, m in r.per_sequence:
                 print(f"{name}  {t}: MPJPE {m['mpjpe']:.2f} cm  jitter {m['jitter']:.2f}")
+    seen = groups.training_pairs() if "seen" in args.group else None
+    grouped = {n: {k: groups.group_metrics(r.per_sequence, k, seen) for k in args.group} for n, r in results.items()}
+    for name, by_key in grouped.items():
+        for k, g in by_key.items():
+            print(groups.format_groups(g, k, name if len(results) > 1 else ""))
     if args.json:
         out = {n: result_json(r.metrics) for n, r in results.items()}
+        for n in out if args.group else ():
+            out[n]["groups"] = {k: {g: result_json(m) for g, m in by.items()} for k, by in grouped[n].items()}
         payload = next(iter(out.values())) if len(out) == 1 else out
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(payload, indent=2) + "\n")
