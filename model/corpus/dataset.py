@@ -39,6 +39,7 @@ from ..body import skeleton
 from ..body.motion import Motion
 from ..body.canonical import turn_windows
 from ..body.mirror import mirror_pose, mirror_sparse
+from ..body.tempo import retime_windows, window_positions
 from ..geom.rotations import yaw_matrix
 from ..mocap.io import iter_motion_files, load_motion
 from ..paths import SPLITS_DIR
@@ -256,23 +257,30 @@ class WindowSampler:
     `take_balance` B in [0, 1] spreads a dataset's windows over its takes in proportion to starts ** (1 - B):
     0 every start equally likely (long takes dominate), 1 every take equally likely, as the evaluation's
     MPJPE weighs them (a mean over takes: a 50-start dash counts as much as a 3,700-start dance).
+    `speed` (low, high) replays a window, with probability `speed_p`, at a speed log-uniform in that range,
+    about its centre and inside its take (`body.tempo`): the same action at tempi it was not performed at.
     Iterating yields one epoch (len(self) batches).
     """
 
     def __init__(self, cache_dir: str | Path, split: str | Path | Sequence[str] = "train", window: int = 96,
                  batch: int = 64, seed: int = 0, augment: bool = True, splits_dir: str | Path | None = None,
                  shift_range: float = 1.0, mirror: float = 0.0, shares: Mapping[str, float] | None = None,
-                 take_balance: float = 0.0, pad_short: bool = False) -> None:
+                 take_balance: float = 0.0, pad_short: bool = False,
+                 speed: tuple[float, float] | None = None, speed_p: float = 0.5) -> None:
         if window < 1 or batch < 1:
             raise ValueError(f"window and batch must be positive, got window={window}, batch={batch}")
         if not 0.0 <= mirror <= 1.0:
             raise ValueError(f"mirror must be a probability in 0..1, got {mirror}")
         if not 0.0 <= take_balance <= 1.0:
             raise ValueError(f"take_balance must be in 0..1, got {take_balance}")
+        if speed is not None and not (0.0 < speed[0] <= speed[1] and 0.0 <= speed_p <= 1.0):
+            raise ValueError(f"speed needs 0 < low <= high and a probability speed_p in 0..1, got {speed}, {speed_p}")
+        self.speed = (float(speed[0]), float(speed[1])) if speed is not None else None
+        self.speed_p = float(speed_p)
         self.window, self.batch, self.augment, self.shift_range = window, batch, augment, float(shift_range)
         self.mirror = float(mirror)
         stems = read_split(split, splits_dir)
-        sparse, pose, starts = [], [], []
+        sparse, pose, starts, bounds = [], [], [], []
         self.missing: list[str] = []
         self.skipped_short: list[str] = []
         self.padded_short: list[str] = []
@@ -296,6 +304,7 @@ class WindowSampler:
             sparse.append(s)
             pose.append(q)
             starts.append(np.arange(offset, offset + n - window + 1))
+            bounds.append(np.full(n, offset))
             self.stems.append(stem)
             offset += n
         if not sparse:
@@ -306,6 +315,9 @@ class WindowSampler:
         self.starts = torch.from_numpy(np.concatenate(starts))
         self.generator = torch.Generator().manual_seed(seed)
         self._steps = torch.arange(window)
+        if self.speed is not None:  # each frame's take: its first frame and its length
+            self._take_lo = torch.from_numpy(np.concatenate(bounds))
+            self._take_len = torch.from_numpy(np.concatenate([np.full(len(b), len(b)) for b in bounds]))
         self.shares: dict[str, float] | None = None
         if shares:
             self._set_shares(dict(shares), [np.full(len(st), i) for i, st in enumerate(starts)])
@@ -370,6 +382,8 @@ class WindowSampler:
             first = self.starts[pick]
         idx = first[:, None] + self._steps[None, :]
         sparse, pose = self.sparse[idx], self.pose6d[idx]
+        if self.augment and self.speed is not None:  # (no draw when off: the stream of earlier runs is kept)
+            sparse, pose = self._retime(first, sparse, pose)
         if self.augment and self.mirror > 0:  # (no draw when off: the stream of earlier runs is kept)
             flip = torch.rand(self.batch, generator=self.generator) < self.mirror
             sparse[flip], pose[flip] = mirror_sparse(sparse[flip]), mirror_pose(pose[flip])
@@ -378,6 +392,18 @@ class WindowSampler:
             shift = torch.zeros(self.batch, 3)
             shift[:, :2] = (torch.rand(self.batch, 2, generator=self.generator) * 2 - 1) * self.shift_range
             sparse, pose = turn_windows(sparse, pose, yaw, shift)
+        return sparse, pose
+
+    def _retime(self, first: Tensor, sparse: Tensor, pose: Tensor) -> tuple[Tensor, Tensor]:
+        """With probability speed_p a window is replayed at a speed log-uniform in `speed` (body.tempo)."""
+        pick = torch.rand(self.batch, generator=self.generator) < self.speed_p
+        lo, hi = math.log(self.speed[0]), math.log(self.speed[1])
+        speed = torch.exp(lo + (hi - lo) * torch.rand(self.batch, generator=self.generator, dtype=torch.float64))
+        if pick.any():
+            f = first[pick]
+            take_lo = self._take_lo[f]
+            pos, _ = window_positions(f, speed[pick], self.window, take_lo, take_lo + self._take_len[f] - 1)
+            sparse[pick], pose[pick] = retime_windows(self.sparse, self.pose6d, pos)
         return sparse, pose
 
     def __iter__(self) -> Iterator[tuple[Tensor, Tensor]]:

@@ -357,6 +357,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pad-short", action="store_true",
                     help="train on takes shorter than a window too, held at their first frame as inference pads a "
                          "short recording (default: skipped; 206 of Bandai-2's 2,320 training takes)")
+    ap.add_argument("--speed", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
+                    help="replay training windows at a speed log-uniform in LOW..HIGH (body.tempo: e.g. 0.8 1.25, "
+                         "the same action at other tempi); default: off")
+    ap.add_argument("--speed-p", type=float, default=0.5, metavar="P",
+                    help="with --speed, the probability that a window is re-timed (default 0.5)")
     ap.add_argument("--lr-scale", nargs="*", default=[], metavar="PREFIX=FACTOR",
                     help="the parameters whose names start with PREFIX learn at FACTOR times the rate (e.g. "
                          "refine.=15 for blocks a resume grew); repeat per prefix")
@@ -440,8 +445,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         sampler = WindowSampler(args.data, read_splits("train", datasets), window=cfg.window, batch=args.batch,
                                 seed=args.seed, augment=True, mirror=args.mirror, shares=shares or None,
-                                take_balance=args.take_balance, pad_short=args.pad_short)
-    except ValueError as e:  # --share / --mirror / --take-balance out of range, no cached take: one line
+                                take_balance=args.take_balance, pad_short=args.pad_short,
+                                speed=tuple(args.speed) if args.speed else None, speed_p=args.speed_p)
+    except ValueError as e:  # --share / --mirror / --take-balance / --speed out of range, no cached take: one line
         ap.error(str(e))
     val_sampler = WindowSampler(args.data, read_splits("val", datasets), window=cfg.window, batch=args.batch,
                                 seed=99, augment=False)
@@ -457,7 +463,9 @@ def main(argv: list[str] | None = None) -> int:
           f"{sampler.num_frames} training frames from {', '.join(datasets)}"
           + (", drawn " + ", ".join(f"{d} {p:.0%}" for d, p in sampler.shares.items()) if sampler.shares else "")
           + (f", take balance {sampler.take_balance:g}" if sampler.take_balance else "")
-          + (f", {len(sampler.padded_short)} short takes padded" if sampler.padded_short else ""))
+          + (f", {len(sampler.padded_short)} short takes padded" if sampler.padded_short else "")
+          + (f", {sampler.speed_p:.0%} of windows re-timed at {sampler.speed[0]:g}-{sampler.speed[1]:g}x"
+             if sampler.speed else ""))
     try:
         opt = make_optimizer(model, args.lr, args.weight_decay, lr_scale)
     except ValueError as e:
@@ -649,7 +657,7 @@ def dataset_windows(data, split: str, datasets, window: int, n: int,
 
 RECIPE_KEYS = ("batch", "lr", "schedule", "warmup", "timesteps", "t_spread", "fk_pos", "fk_vel", "fk_hand", "fk_head",
                "weight_decay", "ema", "config", "set", "init", "bf16", "mirror", "share", "lr_scale",
-               "take_balance", "pad_short")
+               "take_balance", "pad_short", "speed", "speed_p")
 
 
 def recipe(args: dict, datasets) -> dict:

@@ -151,6 +151,30 @@ def test_mirror_augmentation_swaps_the_hands_of_the_chosen_windows(cache):
         D.WindowSampler(out, list(TAKES), window=96, mirror=1.5)
 
 
+def test_speed_replays_windows_faster_inside_their_take(cache):
+    _, out, _ = cache
+    plain = D.WindowSampler(out, list(TAKES), window=96, batch=16, seed=3, augment=True)
+    off = D.WindowSampler(out, list(TAKES), window=96, batch=16, seed=3, augment=True, speed=None)
+    assert all(torch.equal(a, b) for a, b in zip(plain.sample(), off.sample()))  # off draws nothing extra
+    # 3x over the 545-frame walk: a window spans 288 source frames, all whole (the centre of 96 frames re-timed
+    # about it lands on one); the head height and its velocity are blind to the yaw and shift augmentation
+    s = D.WindowSampler(out, [TAKES[0]], window=96, batch=16, seed=3, augment=True, speed=(3.0, 3.0), speed_p=1.0)
+    z = s.sparse[:, 38]
+    sp, po = s.sample()
+    for b in range(16):
+        hits = [a for a in range(0, 545 - 288) if torch.allclose(sp[b, :, 38], z[a + 3:a + 289:3], atol=1e-5)]
+        assert len(hits) == 1, b
+        a = hits[0]
+        assert torch.allclose(sp[b, :, 47], z[a + 3:a + 289:3] - z[a:a + 286:3], atol=1e-5)  # velocity over 3 frames
+        assert torch.allclose(po[b, :, 6:], s.pose6d[a + 3:a + 289:3, 6:], atol=1e-5)  # joints below the root: unturned
+    half = D.WindowSampler(out, [TAKES[0]], window=96, batch=64, seed=3, augment=True, speed=(0.5, 2.0), speed_p=0.5)
+    sp, _ = half.sample()
+    assert torch.isfinite(sp).all() and sp.shape == (64, 96, 54)
+    for bad in ((0.0, 1.0), (2.0, 1.0)):
+        with pytest.raises(ValueError, match="speed"):
+            D.WindowSampler(out, list(TAKES), window=96, speed=bad)
+
+
 def test_dataset_shares_draw_that_fraction_of_the_windows(cache, tmp_path):
     _, out, _ = cache
     mixed = tmp_path / "cache"

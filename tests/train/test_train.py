@@ -87,9 +87,13 @@ def test_train_resume_export(tmp_path, samples_dir, monkeypatch, capsys):
     assert (out2 / "config.json").read_text() == before
     with pytest.raises(SystemExit):  # a take balance outside 0..1: a usage error
         train.main(more + ["--steps", "9", "--take-balance", "1.5"])
-    assert train.main(more + ["--steps", "9", "--config", "mmd_tiny", "--take-balance", "1", "--pad-short"]) == 0
+    with pytest.raises(SystemExit):  # a speed range the wrong way round: a usage error
+        train.main(more + ["--steps", "9", "--speed", "1.25", "0.8"])
+    assert train.main(more + ["--steps", "9", "--config", "mmd_tiny", "--take-balance", "1", "--pad-short",
+                              "--speed", "0.8", "1.25"]) == 0
     last = read_info(out2 / "final.safetensors")["meta"]["segments"][-1]["recipe"]  # (a named same network: fine)
     assert last["take_balance"] == 1.0 and last["pad_short"] is True
+    assert last["speed"] == [0.8, 1.25] and last["speed_p"] == 0.5
     # a resume may grow the network (refine: per-frame blocks from zero); the run keeps its step, moments, EMA
     # (a prefix naming no parameter of the network is a usage error, before anything is written)
     with pytest.raises(SystemExit):
