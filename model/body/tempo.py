@@ -1,8 +1,8 @@
 """Tempo augmentation: a training window replayed s times faster (s < 1: slower).
 
-A style such as "old" or "tired" is largely a slower tempo of an action the data already has; Bandai-1's test
-takes pair actions with styles no training take pairs. Re-timing windows shows the model each action at
-tempi it was not performed at. Frames are read at fractional positions of the take; rotations (6D) and
+Bandai-1's test takes pair actions with styles no training take pairs, and part of what a style such as "old"
+or "tired" changes is the tempo (a hypothesis, to be measured in a run). Re-timing windows shows the model
+each action at tempi it was not performed at. Frames are read at fractional positions of the take; rotations (6D) and
 positions are interpolated linearly between neighbouring frames and the 6D re-orthonormalised (at 60 fps
 neighbours are close, so this is slerp to well under a degree); the tracking velocities are then recomputed
 from the re-timed frames as ``features.sparse_from_globals`` defines them, so they scale with s.

@@ -397,8 +397,9 @@ class WindowSampler:
     def _retime(self, first: Tensor, sparse: Tensor, pose: Tensor) -> tuple[Tensor, Tensor]:
         """With probability speed_p a window is replayed at a speed log-uniform in `speed` (body.tempo)."""
         pick = torch.rand(self.batch, generator=self.generator) < self.speed_p
-        lo, hi = math.log(self.speed[0]), math.log(self.speed[1])
-        speed = torch.exp(lo + (hi - lo) * torch.rand(self.batch, generator=self.generator, dtype=torch.float64))
+        log_lo, log_hi = math.log(self.speed[0]), math.log(self.speed[1])
+        speed = torch.exp(log_lo + (log_hi - log_lo) * torch.rand(self.batch, generator=self.generator,
+                                                                  dtype=torch.float64))
         if pick.any():
             f = first[pick]
             take_lo = self._take_lo[f]
