@@ -280,7 +280,7 @@ class WindowSampler:
         self.window, self.batch, self.augment, self.shift_range = window, batch, augment, float(shift_range)
         self.mirror = float(mirror)
         stems = read_split(split, splits_dir)
-        sparse, pose, starts, bounds = [], [], [], []
+        sparse, pose, starts = [], [], []
         self.missing: list[str] = []
         self.skipped_short: list[str] = []
         self.padded_short: list[str] = []
@@ -304,7 +304,6 @@ class WindowSampler:
             sparse.append(s)
             pose.append(q)
             starts.append(np.arange(offset, offset + n - window + 1))
-            bounds.append(np.full(n, offset))
             self.stems.append(stem)
             offset += n
         if not sparse:
@@ -315,16 +314,16 @@ class WindowSampler:
         self.starts = torch.from_numpy(np.concatenate(starts))
         self.generator = torch.Generator().manual_seed(seed)
         self._steps = torch.arange(window)
-        if self.speed is not None:  # each frame's take: its first frame and its length
-            self._take_lo = torch.from_numpy(np.concatenate(bounds))
-            self._take_len = torch.from_numpy(np.concatenate([np.full(len(b), len(b)) for b in bounds]))
+        # each take's first frame (= its first start, ascending) and number of starts (its frames - window + 1)
+        self._take_first = torch.from_numpy(np.array([st[0] for st in starts]))
+        self._take_count = torch.from_numpy(np.array([len(st) for st in starts]))
         self.shares: dict[str, float] | None = None
         if shares:
             self._set_shares(dict(shares), [np.full(len(st), i) for i, st in enumerate(starts)])
         self.take_balance = float(take_balance)
         self._take_prob: Tensor | None = None
         if take_balance > 0:
-            self._set_take_balance(np.array([st[0] for st in starts]), np.array([len(st) for st in starts]))
+            self._set_take_balance()
 
     def _set_shares(self, shares: dict[str, float], take_of_start: list[np.ndarray]) -> None:
         """Group the starts by dataset (sorted, with offsets) and fix each group's probability."""
@@ -350,15 +349,15 @@ class WindowSampler:
         self._group_prob = torch.tensor(prob, dtype=torch.float64)
         self.shares = {d: float(p) for d, p in zip(found, prob)}
 
-    def _set_take_balance(self, first: np.ndarray, count: np.ndarray) -> None:
+    def _set_take_balance(self) -> None:
         """Each take's probability: its dataset's share (--share, else the dataset's fraction of the starts)
         split over the dataset's takes in proportion to count ** (1 - take_balance)."""
         names = np.array([dataset_of(stem) for stem in self.stems])
+        count = self._take_count.numpy()
         share = self.shares or {d: float(count[names == d].sum() / count.sum()) for d in sorted(set(names))}
         w = count.astype(np.float64) ** (1.0 - self.take_balance)
         prob = np.array([share[d] * w[i] / w[names == d].sum() for i, d in enumerate(names)])
         self._take_prob = torch.from_numpy(prob)
-        self._take_first, self._take_count = torch.from_numpy(first), torch.from_numpy(count)
 
     @property
     def num_frames(self) -> int:
@@ -402,8 +401,10 @@ class WindowSampler:
                                                                   dtype=torch.float64))
         if pick.any():
             f = first[pick]
-            take_lo = self._take_lo[f]
-            pos, _ = window_positions(f, speed[pick], self.window, take_lo, take_lo + self._take_len[f] - 1)
+            take = torch.searchsorted(self._take_first, f, right=True) - 1  # the take each window starts in
+            lo = self._take_first[take]
+            hi = lo + self._take_count[take] + self.window - 2  # its last frame
+            pos, _ = window_positions(f, speed[pick], self.window, lo, hi)
             sparse[pick], pose[pick] = retime_windows(self.sparse, self.pose6d, pos)
         return sparse, pose
 
