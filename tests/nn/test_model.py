@@ -277,3 +277,12 @@ def test_config_overrides_parse_json_values_and_name_a_bad_item():
         config_overrides(["refine=1", "refien=2"])
     with pytest.raises(ValueError, match="expected KEY=VALUE"):
         config_overrides(["refine"])
+
+
+def test_bundled_sidecar_json_matches_the_weights_own_metadata():
+    """assets/mmd_weights.json travels in the add-on and feeds the bench: it must describe the bundled file
+    (it had gone stale for three shipped exports before this test)."""
+    import json
+    weights = ROOT / "assets" / "mmd_weights.safetensors"
+    sidecar = json.loads(weights.with_suffix(".json").read_text())
+    assert sidecar == read_info(weights)
