@@ -55,10 +55,10 @@ from ..nn.ops import scan
 from ..nn.ops import cpu_features, scan_cpu
 from ..nn import network
 from ..nn.network import MambaLayer, ModelConfig, build_denoiser, count_parameters, named_config
+from ..nn.weights import read_info
 from ..paths import PACKAGE_DIR
 
 ROOT = PACKAGE_DIR.parent
-BUNDLED_JSON = ROOT / "assets" / "mmd_weights.json"
 SECTIONS = ("scan", "model", "agrol", "peak", "train", "memory")
 RESULT_TAG = "MMD_BENCH_RESULT "
 HOUR_FRAMES = 216_000
@@ -261,13 +261,14 @@ SAMPLE_RECORDING = ROOT / "assets" / "sample_vr_recording.csv"
 
 
 def bundled_config() -> tuple[str, ModelConfig, str, Path | None]:
-    """(name, config, where it came from, weights) of what the extension ships, else mmd_small (random)."""
-    if BUNDLED_JSON.is_file():
+    """(name, config, where it came from, weights) of what the extension ships, else mmd_small (random).
+    The config is the weights file's own metadata, not the JSON copy beside it."""
+    if BUNDLED_WEIGHTS.is_file():
         with contextlib.suppress(ValueError, KeyError, OSError):
-            info = json.loads(BUNDLED_JSON.read_text())
-            weights = BUNDLED_WEIGHTS if BUNDLED_WEIGHTS.is_file() else None
-            return "bundled", ModelConfig.from_dict(info["config"]), str(BUNDLED_JSON.relative_to(ROOT)), weights
-    return "mmd_small", named_config("mmd_small"), "named_config('mmd_small') (no assets/mmd_weights.json)", None
+            info = read_info(BUNDLED_WEIGHTS)
+            return ("bundled", ModelConfig.from_dict(info["config"]), str(BUNDLED_WEIGHTS.relative_to(ROOT)),
+                    BUNDLED_WEIGHTS)
+    return "mmd_small", named_config("mmd_small"), "named_config('mmd_small') (no assets/mmd_weights.safetensors)", None
 
 
 def _reconstructor(cfg: ModelConfig, device: str, weights: Path | None = None):

@@ -1,4 +1,5 @@
 """Network, diffusion, inference and weights."""
+import json
 import resource
 import subprocess
 import sys
@@ -282,7 +283,6 @@ def test_config_overrides_parse_json_values_and_name_a_bad_item():
 def test_bundled_sidecar_json_matches_the_weights_own_metadata():
     """assets/mmd_weights.json travels in the add-on and feeds the bench: it must describe the bundled file
     (it had gone stale for three shipped exports before this test)."""
-    import json
     weights = ROOT / "assets" / "mmd_weights.safetensors"
     sidecar = json.loads(weights.with_suffix(".json").read_text())
     assert sidecar == read_info(weights)
