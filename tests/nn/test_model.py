@@ -281,7 +281,7 @@ def test_config_overrides_parse_json_values_and_name_a_bad_item():
 
 
 def test_bundled_sidecar_json_matches_the_weights_own_metadata():
-    """assets/mmd_weights.json travels in the add-on and feeds the bench: it must describe the bundled file
+    """assets/mmd_weights.json travels in the add-on beside the weights: it must describe the bundled file
     (it had gone stale for three shipped exports before this test)."""
     weights = ROOT / "assets" / "mmd_weights.safetensors"
     sidecar = json.loads(weights.with_suffix(".json").read_text())
