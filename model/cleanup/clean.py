@@ -6,7 +6,8 @@ result) after, in this order:
 1. **Head**: the root is moved so the head joint sits exactly on the tracked head joint, and the head
    bone takes the tracked orientation (a local rotation of the neck's child only).
 2. **Hands**: two-bone IK on each arm (shoulder -> elbow -> wrist; the elbow flexes about the hinge axis
-   the model gave it, the shoulder swings the arm) puts the wrist on the tracked wrist; the hand takes the
+   the model gave it, or where the model's arm is nearly straight its anatomical axis, always to the
+   anatomical side; the shoulder swings the arm) puts the wrist on the tracked wrist; the hand takes the
    tracked orientation. A wrist beyond the arm's reach is reached by the collar turning the shoulder
    towards it (a shrug); where even that falls short, first the chest twists about its up axis (up to
    35 deg), then it leans towards the wrist about the head (up to 15 deg; the head stays), each eased over
@@ -241,15 +242,71 @@ def _lean_chest(local: np.ndarray, trans: np.ndarray, rest: np.ndarray, targets:
     return True
 
 
+# Each hinge's flexion axis in its chain's first joint's rest frame, as the normal of the bend
+# cross(first - middle, end - middle) of a flexed limb: the elbows bend the forearm forward, the knees the
+# shin backward (SMPL rest pose: x to the body's left, y up, z forward; measured on the bent frames of
+# assets/sample_take.bvh, tests/cleanup/test_cleanup.py).
+HINGE_AXES = {18: (0.0, 1.0, 0.0), 19: (0.0, -1.0, 0.0), 4: (-1.0, 0.0, 0.0), 5: (-1.0, 0.0, 0.0)}
+BEND_SURE = np.sin(np.radians(15.0))  # a limb bent less than this has no bend plane worth keeping
+
+
+def _hinge_axis(a: np.ndarray, b: np.ndarray, c: np.ndarray, g0: np.ndarray, middle: int,
+                blend: bool = True) -> np.ndarray:
+    """The axis (N, 3) the middle joint flexes about: the normal of the model's bend where the limb is
+    clearly bent, turned to the anatomical side (a limb bent backwards flexes forwards through straight);
+    blending into the joint's anatomical axis (HINGE_AXES, carried by the first joint) as the limb
+    straightens, where the model's bend plane is noise and flips from frame to frame."""
+    up = _unit(a - b)
+    ref = g0 @ np.asarray(HINGE_AXES[middle])
+    ref = _unit(ref - np.sum(ref * up, axis=-1, keepdims=True) * up)
+    bend = np.cross(a - b, c - b)
+    sin_bend = np.linalg.norm(bend, axis=-1) / np.maximum(
+        np.linalg.norm(a - b, axis=-1) * np.linalg.norm(c - b, axis=-1), 1e-12)
+    bend = _unit(bend) * np.where(np.sum(bend * ref, axis=-1) < 0, -1.0, 1.0)[:, None]
+    w = np.clip(sin_bend / BEND_SURE, 0.0, 1.0) if blend else (sin_bend > 1e-9).astype(float)
+    w = w * w * (3 - 2 * w)  # smoothstep: no kink where the blend starts
+    axis = _unit(w[:, None] * bend + (1 - w[:, None]) * ref)
+    return np.where(np.linalg.norm(w[:, None] * bend + (1 - w[:, None]) * ref, axis=-1, keepdims=True) > 1e-9,
+                    axis, ref)
+
+
+def _hinge_angle(axis: np.ndarray, v: np.ndarray, w: np.ndarray, d: np.ndarray, a_b: np.ndarray) -> np.ndarray:
+    """The turn (N,) of the lower limb v (middle -> end) about ``axis`` that puts the end at distance d
+    from the first joint (w: first -> middle), anatomically bent (the bend's normal along the axis), the
+    smaller of such turns; the nearest reachable distance where d is not."""
+    vp = np.sum(axis * v, axis=-1)
+    A = vp * np.sum(axis * w, axis=-1)
+    B = np.sum(w * v, axis=-1) - A
+    C = np.sum(w * np.cross(axis, v), axis=-1)
+    k = 0.5 * (d ** 2 - np.sum(w * w, axis=-1) - np.sum(v * v, axis=-1))
+    R = np.maximum(np.hypot(B, C), 1e-12)
+    gamma = np.arctan2(C, B)
+    spread = np.arccos(np.clip((k - A) / R, -1.0, 1.0))
+    best = np.zeros(len(v))
+    best_key = np.full(len(v), np.inf)
+    for delta in (gamma + spread, gamma - spread):
+        delta = (delta + np.pi) % (2 * np.pi) - np.pi
+        v2 = (axis_angle_rotation(axis, delta) @ v[..., None])[..., 0]
+        anatomical = np.sum(np.cross(a_b, v2) * axis, axis=-1) >= -1e-9
+        key = np.abs(delta) + np.where(anatomical, 0.0, 10.0)  # anatomical first, then the smaller turn
+        better = key < best_key
+        best = np.where(better, delta, best)
+        best_key = np.where(better, key, best_key)
+    return best
+
+
 def _solve_chain(local: np.ndarray, glob: np.ndarray, pos: np.ndarray, chain: tuple[int, int, int],
                  target: np.ndarray, rest: np.ndarray, frames: np.ndarray | None = None) -> np.ndarray:
     """Two-bone IK, in place in ``local``, where ``frames`` (bool mask, default all): the chain's end
-    reaches ``target`` (N, 3), clamped to the reach. The middle joint is a hinge: it flexes about its own
-    axis in the model's pose (the normal of the limb's plane) until the end is at the target's distance;
-    then the first joint swings the limb (minimal rotation) to point at the target. Twist and the bend's
-    plane are the model's. (Moving the middle joint within the plane of (root, middle, target) instead,
-    as before, also turned the elbow about the other axes: Bandai-2 validation MPJRE with the cleanup
-    3.16 -> 2.82 deg, MPJPE 2.94 -> 2.83 cm.) Returns the end's residual distance (N,)."""
+    reaches ``target`` (N, 3), clamped to the reach. The middle joint is a hinge: it flexes about its axis
+    (``_hinge_axis``: the normal of the limb's plane in the model's pose, the joint's anatomical axis where
+    the limb is nearly straight) until the end is at the target's distance; then the first joint swings the
+    limb (minimal rotation) to point at the target. Twist and, where the limb is bent, the bend's plane are
+    the model's. (Moving the middle joint within the plane of (root, middle, target) instead, as before,
+    also turned the elbow about the other axes: Bandai-2 validation MPJRE with the cleanup 3.16 -> 2.82
+    deg, MPJPE 2.94 -> 2.83 cm. Bending in the model's plane alone flipped a nearly straight elbow from
+    one side to the other between frames: the sample take's right elbow, jerk 36 against 1 elsewhere.)
+    Returns the end's residual distance (N,)."""
     j0, j1, j2 = chain
     sel = np.ones(len(local), dtype=bool) if frames is None else frames
     if not sel.any():
@@ -258,16 +315,14 @@ def _solve_chain(local: np.ndarray, glob: np.ndarray, pos: np.ndarray, chain: tu
     l1, l2 = float(np.linalg.norm(off[j1])), float(np.linalg.norm(off[j2]))
     a, b, c, t = pos[sel, j0], pos[sel, j1], pos[sel, j2], target[sel]
     d = np.clip(np.linalg.norm(t - a, axis=-1), abs(l1 - l2) + 1e-6, l1 + l2 - 1e-6)
-    normal = np.cross(a - b, c - b)
-    straight = np.linalg.norm(normal, axis=-1) < 1e-9
-    if straight.any():  # no plane to bend in: any perpendicular
-        u = _unit(c - a)
-        ref = np.where(np.abs(u[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-        normal[straight] = np.cross(u[straight], ref[straight])
-    normal = _unit(normal)
-    phi = np.arccos(np.clip(np.sum(_unit(a - b) * _unit(c - b), axis=-1), -1.0, 1.0))  # the joint's inner angle
-    phi_new = np.arccos(np.clip((l1 ** 2 + l2 ** 2 - d ** 2) / (2 * l1 * l2), -1.0, 1.0))
-    flex = axis_angle_rotation(normal, phi_new - phi)
+    axis = _hinge_axis(a, b, c, glob[sel, j0], j1)
+    flex = axis_angle_rotation(axis, _hinge_angle(axis, c - b, b - a, d, a - b))
+    # an axis blended towards the anatomical one is not quite normal to the lower bone, which can leave the
+    # end a fraction of a millimetre off the distance: a second turn in the plane the first one made
+    # (clearly bent limbs: none) makes it exact
+    v1 = (flex @ (c - b)[..., None])[..., 0]
+    axis2 = _hinge_axis(a, b, b + v1, glob[sel, j0], j1, blend=False)
+    flex = axis_angle_rotation(axis2, _hinge_angle(axis2, v1, b - a, d, a - b)) @ flex
     g1 = flex @ glob[sel, j1]
     c_new = b + (flex @ (c - b)[..., None])[..., 0]
     swing = rotation_between(c_new - a, t - a)
@@ -276,7 +331,7 @@ def _solve_chain(local: np.ndarray, glob: np.ndarray, pos: np.ndarray, chain: tu
     local[sel, j0] = np.swapaxes(glob[sel, skeleton.PARENTS[j0]], -1, -2) @ g0n
     local[sel, j1] = np.swapaxes(g0n, -1, -2) @ g1n
     res = np.zeros(len(local))
-    res[sel] = np.abs(np.linalg.norm(t - a, axis=-1) - d)
+    res[sel] = np.abs(np.linalg.norm(t - a, axis=-1) - np.linalg.norm(c_new - a, axis=-1))
     return res
 
 

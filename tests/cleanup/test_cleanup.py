@@ -107,8 +107,9 @@ def test_feet_planted_on_the_floor_head_and_wrists_on_target(take, s):
 
 
 def test_limb_ik_flexes_the_middle_joint_about_its_own_hinge(take):
-    """The elbow / knee only flexes about the axis it bends about in the model's pose (the limb's plane
-    keeps its place on the upper bone), the end reaches the target, the other joints do not move."""
+    """Where the limb is clearly bent in the model's pose, the elbow / knee only flexes about the axis it
+    bends about (the limb's plane keeps its place on the upper bone); everywhere the end reaches the
+    target and the other joints do not move."""
     from model.cleanup import clean as C
     bad = sliding(take, amp_deg=12.0)
     local = bad.local_rot.double().numpy().copy()
@@ -127,9 +128,12 @@ def test_limb_ik_flexes_the_middle_joint_about_its_own_hinge(take):
         change = np.swapaxes(before[:, j1], -1, -2) @ local[:, j1]
         hinge_world = np.cross(pos[:, j0] - pos[:, j1], pos[:, j2] - pos[:, j1])
         hinge = (np.swapaxes(glob[:, j1], -1, -2) @ hinge_world[..., None])[..., 0]
+        bent = np.linalg.norm(hinge, axis=-1) / np.linalg.norm(pos[:, j0] - pos[:, j1], axis=-1) \
+            / np.linalg.norm(pos[:, j2] - pos[:, j1], axis=-1) >= C.BEND_SURE
+        assert bent.mean() > 0.1, bent.mean()  # (the test take is mostly near-straight limbs)
         hinge /= np.linalg.norm(hinge, axis=-1, keepdims=True)
         turned = np.abs(np.einsum("nij,nj->ni", change, hinge) - hinge).max(axis=1)
-        assert turned.max() < 1e-6  # the hinge axis is the turn's fixed direction
+        assert turned[bent].max() < 1e-6  # the hinge axis is the turn's fixed direction
         assert np.abs(np.arccos(np.clip((np.trace(change, axis1=1, axis2=2) - 1) / 2, -1, 1))).max() > 0.01
         pos, glob = fk_np(local, trans, rest)
 
@@ -266,3 +270,51 @@ def test_rig_pose_is_the_smpl_motion(take, kw):
         assert np.abs(inplace[:, 0, :2]).max() < 0.01
         assert all(n.endswith((".L", ".R")) == (n[:-2] + (".R" if n.endswith(".L") else ".L") in lay.names)
                    for n in lay.names)
+
+
+def test_hinge_axes_are_the_bend_of_real_limbs(take):
+    """HINGE_AXES (each hinge's flexion axis in its chain's first joint's rest frame) is the side real
+    elbows and knees bend to: the bend's normal on the take's clearly bent frames, seen from the upper bone."""
+    from model.cleanup import clean as C
+    rest = take.rest_joints(torch.float64).numpy()
+    pos, glob = fk_np(take.local_rot.double().numpy(), take.trans.double().numpy(), rest)
+    for j0, j1, j2 in C.ARMS + C.LEGS:
+        a, b, c = pos[:, j0], pos[:, j1], pos[:, j2]
+        n = np.cross(a - b, c - b)
+        sin_bend = np.linalg.norm(n, axis=-1) / np.linalg.norm(a - b, axis=-1) / np.linalg.norm(c - b, axis=-1)
+        local_n = np.einsum("nji,nj->ni", glob[:, j0], n)
+        local_n /= np.linalg.norm(local_n, axis=-1, keepdims=True)
+        bent = sin_bend > 0.15
+        assert bent.sum() >= 10, (j1, bent.sum())
+        side = local_n[bent] @ np.asarray(C.HINGE_AXES[j1])
+        assert (side > 0.8).mean() > 0.95, (j1, np.percentile(side, [5, 50]))
+
+
+def test_nearly_straight_elbow_bends_forwards_without_flipping(take):
+    """A model elbow that wavers about straight (bent a little backwards, then a little forwards, frame
+    by frame) and a still wrist target well inside the reach: the IK bends the elbow the anatomical way in
+    every frame and the elbow stays put (with the bend's plane the model's alone it jumped 7.8 cm from
+    frame to frame here); the wrist is on its target."""
+    from model.cleanup import clean as C
+    n = 40
+    local = np.tile(np.eye(3), (n, 22, 1, 1))
+    local[:, 0] = take.local_rot[0, 0].double().numpy()  # the take's upright root
+    trans = np.zeros((n, 3))
+    rest = take.rest_joints(torch.float64).numpy()
+    shoulder, elbow, wrist = C.ARMS[1]
+    hinge = np.asarray(C.HINGE_AXES[elbow])
+    wobble = np.radians(3.0) * np.where(np.arange(n) % 2 == 0, 1.0, -1.0)  # +-3 deg about straight
+    local[:, elbow] = R.axis_angle_to_matrix(torch.from_numpy(hinge[None] * wobble[:, None])).numpy()
+    pos, glob = fk_np(local, trans, rest)
+    off = C._offsets(rest)
+    reach = np.linalg.norm(off[elbow]) + np.linalg.norm(off[wrist])
+    target = pos[:, shoulder] + 0.85 * reach * C._unit(pos[:, wrist] - pos[:, shoulder])
+    target[:] = target[0]  # a still target
+    res = C._solve_chain(local, glob, pos, C.ARMS[1], target, rest)
+    new_pos, new_glob = fk_np(local, trans, rest)
+    assert res.max() < 1e-6 and np.abs(new_pos[:, wrist] - target).max() < 1e-6
+    a, b, c = new_pos[:, shoulder], new_pos[:, elbow], new_pos[:, wrist]
+    side = np.einsum("ni,ni->n", np.cross(a - b, c - b), new_glob[:, shoulder] @ hinge)
+    assert (side > 0).all()  # bent forwards everywhere
+    step = np.linalg.norm(np.diff(new_pos[:, elbow], axis=0), axis=-1)
+    assert step.max() < 0.005, step.max()
