@@ -29,6 +29,20 @@ def _metrics(take, rec, finish, gt) -> dict:
     return out, result, raw
 
 
+def _worst_joint(motion) -> dict:
+    """The joint with the most jerk (mean over frames, 10^2 m/s^3, as the jitter metric): where a cleanup
+    step that snaps (an IK flip) shows, which the all-joint mean dilutes."""
+    import numpy as np
+
+    from model.body import skeleton
+
+    pos = motion.global_joints()[0].double().numpy()
+    jerk = np.linalg.norm(pos[3:] - 3 * pos[2:-1] + 3 * pos[1:-2] - pos[:-3], axis=-1) * motion.fps ** 3 / 100
+    per_joint = jerk.mean(axis=0)
+    j = int(per_joint.argmax())
+    return {"joint": skeleton.JOINT_NAMES[j], "jitter": float(per_joint[j])}
+
+
 def figures() -> dict:
     import torch
 
@@ -67,7 +81,8 @@ def figures() -> dict:
     out["smoothing"] = {"sigma_s": sigma, "jitter_off": base["jitter"], "jitter_on": smooth["jitter"],
                         "jitter_cut": 1 - smooth["jitter"] / base["jitter"], "mpjpe_off": base["mpjpe"],
                         "mpjpe_on": smooth["mpjpe"], "hand_pe_off": base["hand_pe"],
-                        "hand_pe_on": smooth["hand_pe"], "wrist_cm_on": smooth.get("wrist_cm")}
+                        "hand_pe_on": smooth["hand_pe"], "wrist_cm_on": smooth.get("wrist_cm"),
+                        "worst_joint_off": _worst_joint(result), "worst_joint_on": _worst_joint(sresult)}
     out["smoothing"]["sweep"] = {}
     for s in (0.02, 0.03, 0.04, 0.05, 0.1):
         m = _metrics(auto, rec, pipeline.Finish(smooth_s=s), gt1)[0]
