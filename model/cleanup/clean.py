@@ -265,33 +265,29 @@ def _hinge_axis(a: np.ndarray, b: np.ndarray, c: np.ndarray, g0: np.ndarray, mid
     bend = _unit(bend) * np.where(np.sum(bend * ref, axis=-1) < 0, -1.0, 1.0)[:, None]
     w = np.clip(sin_bend / BEND_SURE, 0.0, 1.0) if blend else (sin_bend > 1e-9).astype(float)
     w = w * w * (3 - 2 * w)  # smoothstep: no kink where the blend starts
-    axis = _unit(w[:, None] * bend + (1 - w[:, None]) * ref)
-    return np.where(np.linalg.norm(w[:, None] * bend + (1 - w[:, None]) * ref, axis=-1, keepdims=True) > 1e-9,
-                    axis, ref)
+    mix = w[:, None] * bend + (1 - w[:, None]) * ref
+    return np.where(np.linalg.norm(mix, axis=-1, keepdims=True) > 1e-9, _unit(mix), ref)
 
 
-def _hinge_angle(axis: np.ndarray, v: np.ndarray, w: np.ndarray, d: np.ndarray, a_b: np.ndarray) -> np.ndarray:
-    """The turn (N,) of the lower limb v (middle -> end) about ``axis`` that puts the end at distance d
-    from the first joint (w: first -> middle), anatomically bent (the bend's normal along the axis), the
-    smaller of such turns; the nearest reachable distance where d is not."""
-    vp = np.sum(axis * v, axis=-1)
-    A = vp * np.sum(axis * w, axis=-1)
-    B = np.sum(w * v, axis=-1) - A
-    C = np.sum(w * np.cross(axis, v), axis=-1)
-    k = 0.5 * (d ** 2 - np.sum(w * w, axis=-1) - np.sum(v * v, axis=-1))
-    R = np.maximum(np.hypot(B, C), 1e-12)
+def _hinge_angle(axis: np.ndarray, lower: np.ndarray, upper: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """The turn (N,) of the lower bone (middle -> end, (N, 3)) about ``axis`` that puts the end at distance
+    d from the first joint (``upper``: first -> middle), bent the anatomical way (the bend's normal along
+    the axis), the smaller of such turns; the nearest reachable distance where d is not.
+    |upper + R(delta) lower| = d is  A + B cos(delta) + C sin(delta) = k: two roots about gamma."""
+    along = np.sum(axis * lower, axis=-1)
+    A = along * np.sum(axis * upper, axis=-1)
+    B = np.sum(upper * lower, axis=-1) - A
+    C = np.sum(upper * np.cross(axis, lower), axis=-1)
+    k = 0.5 * (d ** 2 - np.sum(upper * upper, axis=-1) - np.sum(lower * lower, axis=-1))
     gamma = np.arctan2(C, B)
-    spread = np.arccos(np.clip((k - A) / R, -1.0, 1.0))
-    best = np.zeros(len(v))
-    best_key = np.full(len(v), np.inf)
+    spread = np.arccos(np.clip((k - A) / np.maximum(np.hypot(B, C), 1e-12), -1.0, 1.0))
+    best, best_key = np.zeros(len(lower)), np.full(len(lower), np.inf)
     for delta in (gamma + spread, gamma - spread):
         delta = (delta + np.pi) % (2 * np.pi) - np.pi
-        v2 = (axis_angle_rotation(axis, delta) @ v[..., None])[..., 0]
-        anatomical = np.sum(np.cross(a_b, v2) * axis, axis=-1) >= -1e-9
+        turned = (axis_angle_rotation(axis, delta) @ lower[..., None])[..., 0]
+        anatomical = np.sum(np.cross(-upper, turned) * axis, axis=-1) >= -1e-9
         key = np.abs(delta) + np.where(anatomical, 0.0, 10.0)  # anatomical first, then the smaller turn
-        better = key < best_key
-        best = np.where(better, delta, best)
-        best_key = np.where(better, key, best_key)
+        best, best_key = np.where(key < best_key, delta, best), np.minimum(key, best_key)
     return best
 
 
@@ -316,13 +312,13 @@ def _solve_chain(local: np.ndarray, glob: np.ndarray, pos: np.ndarray, chain: tu
     a, b, c, t = pos[sel, j0], pos[sel, j1], pos[sel, j2], target[sel]
     d = np.clip(np.linalg.norm(t - a, axis=-1), abs(l1 - l2) + 1e-6, l1 + l2 - 1e-6)
     axis = _hinge_axis(a, b, c, glob[sel, j0], j1)
-    flex = axis_angle_rotation(axis, _hinge_angle(axis, c - b, b - a, d, a - b))
+    flex = axis_angle_rotation(axis, _hinge_angle(axis, c - b, b - a, d))
     # an axis blended towards the anatomical one is not quite normal to the lower bone, which can leave the
     # end a fraction of a millimetre off the distance: a second turn in the plane the first one made
     # (clearly bent limbs: none) makes it exact
     v1 = (flex @ (c - b)[..., None])[..., 0]
     axis2 = _hinge_axis(a, b, b + v1, glob[sel, j0], j1, blend=False)
-    flex = axis_angle_rotation(axis2, _hinge_angle(axis2, v1, b - a, d, a - b)) @ flex
+    flex = axis_angle_rotation(axis2, _hinge_angle(axis2, v1, b - a, d)) @ flex
     g1 = flex @ glob[sel, j1]
     c_new = b + (flex @ (c - b)[..., None])[..., 0]
     swing = rotation_between(c_new - a, t - a)
