@@ -14,7 +14,9 @@ Convention (:func:`detect_convention`)
     *position* front to back while the HMD's own facing stays the same, so the cues compare where
     things are with where the face points: the performer walks forwards (velocity along the facing),
     the eyes sit in front of the neck the head turns about (the "pivot"), and the hands are mostly in
-    front of the head. A Z-up file is taken as Blender's axes.
+    front of the head. Both readings are scored, each with the head axis that is up in it (joint poses'
+    +Y or a device's +Z) and its facing: a headset pitched down reads, mirrored, like a joint pose
+    pitched up, which only the positions tell apart. A Z-up file is taken as Blender's axes.
 
 Offsets (:func:`choose_offsets`), in this order
     1. the writer's metadata header (``# mmd-tracking: offsets=quest``);
@@ -198,25 +200,30 @@ def detect_convention(t: np.ndarray, hp: np.ndarray, hquat: np.ndarray, lp: np.n
             parts.append("positions look mirrored, but a left-handed Z-up world is not supported: assumed blender")
             return Choice("blender", ", ".join(parts), 0.5)
         return Choice("blender", ", ".join(parts), min(conf_up, 0.75 + 0.25 * _clip01(ev)))
-    c, k = basis("openxr")
-    R = c @ hR_file @ k
-    # joint poses (SMPL head +Y up) read with the wrong handedness get their +Y pointing down, while a
-    # device's +Z stays up either way: joint data settle the handedness by themselves
-    y_up = {conv: float(np.mean((basis(conv)[0] @ hR_file @ basis(conv)[1])[:, 2, 1])) for conv in ("openxr", "unity")}
-    if max(y_up.values()) > 0.5 and min(y_up.values()) < -0.5:
-        conv = max(y_up, key=lambda x: y_up[x])
-        parts.append(f"joint poses: the head's +Y is up only as {conv} ({y_up[conv]:+.2f})")
-        return Choice(conv, ", ".join(parts), min(conf_up, _confidence(y_up[conv], 0.8)))
-    style, _ = _head_style(R)
-    ev, cues = handedness_evidence(t, hp @ c.T, R, lp @ c.T, rp @ c.T, style)
-    conf = min(conf_up, _confidence(ev, 0.6))
-    if abs(ev) < 0.1:
+    # Y up: OpenXR (right-handed) or Unity (left-handed). Each reading is scored on its own terms: which
+    # head axis is up in it (a joint pose's +Y, a device's +Z: _head_style), how upright that axis is, and
+    # whether the positions agree with the facing it implies. The wrong reading turns the vertical part of
+    # the head's +Y over and keeps its +Z: joint poses then look upside down, while a device pitched down
+    # (an exhausted or sad performer) looks like a joint pose pitched up, which only the positions refute.
+    scores, notes = {}, {}
+    for conv in ("openxr", "unity"):
+        c, k = basis(conv)
+        R = c @ hR_file @ k
+        style, _ = _head_style(R)
+        upright = float(np.mean(R[:, 2, 1] if style == "joint" else R[:, 2, 2]))
+        ev, cues = handedness_evidence(t, hp @ c.T, R, lp @ c.T, rp @ c.T, style)
+        u = float(np.clip((upright - 0.3) / 0.4, -1.0, 1.0))  # an up axis within ~45 deg of vertical: +1
+        scores[conv] = ev + u
+        notes[conv] = f"{conv} as {style} poses: upright {upright:+.2f}, {cues}"
+    margin = scores["openxr"] - scores["unity"]
+    if abs(margin) < 0.2:
         conv = default if default in ("openxr", "unity") else "openxr"
-        parts.append(f"handedness unclear ({cues}), format default {conv}")
+        parts.append(f"handedness unclear ({notes['openxr']}; {notes['unity']}), format default {conv}")
         return Choice(conv, ", ".join(parts), 0.5)
-    handed = "right" if ev > 0 else "left"
-    parts.append(f"{handed}-handed ({cues})")
-    return Choice("openxr" if ev > 0 else "unity", ", ".join(parts), conf)
+    conv = "openxr" if margin > 0 else "unity"
+    parts.append(f"{'right' if conv == 'openxr' else 'left'}-handed ({notes[conv]}; against "
+                 f"{notes['unity' if conv == 'openxr' else 'openxr']})")
+    return Choice(conv, ", ".join(parts), min(conf_up, _confidence(margin, 1.2)))
 
 
 # --------------------------------------------------------------------------------------------------

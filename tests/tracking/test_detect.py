@@ -124,3 +124,33 @@ def test_no_tpose_in_the_sample_takes(take_joints, samples_dir):
         dev = T.remove_offsets(joints, "quest")  # what the devices saw
         frame, _ = detect.find_tpose(dev.head, dev.left, dev.right, 60.0)
         assert frame is None, path.name
+
+
+@pytest.mark.parametrize("conv", ["unity", "openxr"])
+def test_a_headset_pitched_down_is_not_read_as_mirrored_joint_poses(tmp_path, take_joints, conv):
+    """A performer who looks down the whole take (the Bandai "exhausted" and "sad" styles: ~45 deg): in
+    the wrong handedness the headset's forward axis points up, like a joint pose's +Y, and the old
+    shortcut for joint poses took that reading (convention and offsets both wrong, confidence 0.8-0.9).
+    Each reading is now weighed with the positions' evidence."""
+    m = take_joints.copy()
+    pitch = np.radians(45.0)  # about the head joint's +X (SMPL: the body's left), +Z forward turning down
+    down = np.array([[1, 0, 0], [0, np.cos(pitch), -np.sin(pitch)], [0, np.sin(pitch), np.cos(pitch)]])
+    m[:, 0, :3, :3] = m[:, 0, :3, :3] @ down
+    path = tmp_path / "rec.csv"
+    T.write_device_recording(m[:, 0], m[:, 1], m[:, 2], path, "csv", convention=conv, rate_hz=72.0, offsets="quest",
+                             metadata=False)
+    tr = T.load_tracking(path, offsets="auto")
+    assert tr.info["convention"] == conv, tr.info["convention_how"]
+    assert tr.info["offsets"] == "quest", tr.info["offsets_how"]
+
+
+def test_detect_sweep_counts_what_it_reads_back():
+    """model.tracking.detect_sweep on the sample take: one recording per (convention, offsets), read right."""
+    from model.mocap.io import load_motion
+    from model.tracking import detect_sweep
+
+    res = detect_sweep.sweep([("sample", load_motion(SAMPLE_TAKE, fps=60.0))], ["unity", "openxr"], ["quest"],
+                             progress=False)
+    assert set(res) == {("unity", "quest"), ("openxr", "quest")}
+    for row in res.values():
+        assert row["takes"] == 1 and row["convention_wrong"] == 0 and row["offsets_wrong"] == 0 and row["silent"] == 0
