@@ -16,23 +16,11 @@ import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
-import numpy as np
-
-from ..body import skeleton
 from ..body.motion import Motion
 from . import recording
+from .synth import motion_transforms
 
 WARN_BELOW = 0.7  # recording.load_tracking warns below this convention confidence
-
-
-def joint_transforms(motion: Motion) -> np.ndarray:
-    """(N, 3, 4, 4) head / left wrist / right wrist world transforms of a Motion."""
-    pos, rot = motion.global_joints()
-    idx = list(skeleton.SPARSE_JOINTS)
-    m = np.tile(np.eye(4), (motion.num_frames, 3, 1, 1))
-    m[:, :, :3, :3] = rot[:, idx].double().numpy()
-    m[:, :, :3, 3] = pos[:, idx].double().numpy()
-    return m
 
 
 def sweep(motions: Sequence[tuple[str, Motion]], conventions: Sequence[str], offsets: Sequence[str],
@@ -46,7 +34,7 @@ def sweep(motions: Sequence[tuple[str, Motion]], conventions: Sequence[str], off
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "recording.csv"
         for name, motion in tqdm(motions, desc="detect", unit="take", disable=not progress, file=sys.stderr):
-            m = joint_transforms(motion)
+            m = motion_transforms(motion)
             for (conv, off), row in out.items():
                 recording.write_device_recording(m[:, 0], m[:, 1], m[:, 2], path, "csv", convention=conv,
                                                  rate_hz=72.0, offsets=off, metadata=False)

@@ -18,11 +18,8 @@ from ..mocap.io import load_motion
 from .recording import write_device_recording
 
 
-def joint_transforms(path: str | Path, scale: float = 1.0) -> np.ndarray:
-    """(N, 3, 4, 4) head / left wrist / right wrist world transforms at 60 fps; ``scale`` makes the
-    performer that much taller or shorter (the SMPL skeleton and the whole take scaled about the origin,
-    which is on the floor: the ground truth is then ``Motion(local_rot, scale * trans, scale=scale)``)."""
-    motion = load_motion(path, fps=60.0)
+def motion_transforms(motion, scale: float = 1.0) -> np.ndarray:
+    """(N, 3, 4, 4) head / left wrist / right wrist world transforms of a Motion, positions times ``scale``."""
     pos, rot = motion.global_joints()
     pos = pos * scale
     idx = list(skeleton.SPARSE_JOINTS)
@@ -30,6 +27,13 @@ def joint_transforms(path: str | Path, scale: float = 1.0) -> np.ndarray:
     m[:, :, :3, :3] = rot[:, idx].double().numpy()
     m[:, :, :3, 3] = pos[:, idx].double().numpy()
     return m
+
+
+def joint_transforms(path: str | Path, scale: float = 1.0) -> np.ndarray:
+    """(N, 3, 4, 4) head / left wrist / right wrist world transforms at 60 fps; ``scale`` makes the
+    performer that much taller or shorter (the SMPL skeleton and the whole take scaled about the origin,
+    which is on the floor: the ground truth is then ``Motion(local_rot, scale * trans, scale=scale)``)."""
+    return motion_transforms(load_motion(path, fps=60.0), scale)
 
 
 def main(argv: list[str] | None = None) -> int:
