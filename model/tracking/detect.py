@@ -221,8 +221,9 @@ def detect_convention(t: np.ndarray, hp: np.ndarray, hquat: np.ndarray, lp: np.n
         parts.append(f"handedness unclear ({notes['openxr']}; {notes['unity']}), format default {conv}")
         return Choice(conv, ", ".join(parts), 0.5)
     conv = "openxr" if margin > 0 else "unity"
-    parts.append(f"{'right' if conv == 'openxr' else 'left'}-handed ({notes[conv]}; against "
-                 f"{notes['unity' if conv == 'openxr' else 'openxr']})")
+    other = "unity" if conv == "openxr" else "openxr"
+    parts.append(f"{'right' if conv == 'openxr' else 'left'}-handed ({notes[conv]}: score {scores[conv]:+.2f} "
+                 f"against {scores[other]:+.2f} as {other})")
     return Choice(conv, ", ".join(parts), min(conf_up, _confidence(margin, 1.2)))
 
 
