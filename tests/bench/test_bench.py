@@ -161,3 +161,16 @@ def test_step_profile_splits_a_step_and_times_variants_side_by_side(tmp_path: Pa
     for bad in ("d_sate=8", "d_state"):  # a misspelt key or no value: one usage error, no traceback
         with pytest.raises(SystemExit):
             step_profile.main(["--config", "mmd_tiny", "--vary", bad, "--rounds", "1"])
+
+
+def test_detect_sweep_counts_what_it_reads_back():
+    """model.bench.detect_sweep on the sample take: one recording per (convention, offsets), read right."""
+    from model.mocap.io import load_motion
+    from model.bench import detect_sweep
+
+    sample = load_motion(ROOT / "assets" / "sample_take.bvh", fps=60.0)
+    res = detect_sweep.sweep([("sample", sample)], ["unity", "openxr"], ["quest"],
+                             progress=False)
+    assert set(res) == {("unity", "quest"), ("openxr", "quest")}
+    for row in res.values():
+        assert row["takes"] == 1 and row["convention_wrong"] == 0 and row["offsets_wrong"] == 0 and row["silent"] == 0

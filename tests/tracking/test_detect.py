@@ -143,14 +143,3 @@ def test_a_headset_pitched_down_is_not_read_as_mirrored_joint_poses(tmp_path, ta
     assert tr.info["convention"] == conv, tr.info["convention_how"]
     assert tr.info["offsets"] == "quest", tr.info["offsets_how"]
 
-
-def test_detect_sweep_counts_what_it_reads_back():
-    """model.tracking.detect_sweep on the sample take: one recording per (convention, offsets), read right."""
-    from model.mocap.io import load_motion
-    from model.tracking import detect_sweep
-
-    res = detect_sweep.sweep([("sample", load_motion(SAMPLE_TAKE, fps=60.0))], ["unity", "openxr"], ["quest"],
-                             progress=False)
-    assert set(res) == {("unity", "quest"), ("openxr", "quest")}
-    for row in res.values():
-        assert row["takes"] == 1 and row["convention_wrong"] == 0 and row["offsets_wrong"] == 0 and row["silent"] == 0

@@ -1,6 +1,6 @@
 """How often auto-detection reads a recording right: synthetic recordings of many Bandai takes.
 
-    python -m model.tracking.detect_sweep [--cache ~/.cache/mmd-data/cache] [--split train val] [--every 20]
+    python -m model.bench.detect_sweep [--cache ~/.cache/mmd-data/cache] [--split train val] [--every 20]
 
 Each take's head and wrist joints are written as a device recording (``write_device_recording``: CSV, 72 Hz,
 no header) in each of the given conventions with each of the given device offsets, read back with
@@ -17,8 +17,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from ..body.motion import Motion
-from . import recording
-from .synth import motion_transforms
+from ..tracking import recording
+from ..tracking.synth import motion_transforms
 
 WARN_BELOW = 0.7  # recording.load_tracking warns below this convention confidence
 
