@@ -32,13 +32,10 @@ def _metrics(take, rec, finish, gt) -> dict:
 def _worst_joint(motion) -> dict:
     """The joint with the most jerk (mean over frames, 10^2 m/s^3, as the jitter metric): where a cleanup
     step that snaps (an IK flip) shows, which the all-joint mean dilutes."""
-    import numpy as np
-
     from model.body import skeleton
+    from model.eval.metrics import JITTER_UNIT, jerk
 
-    pos = motion.global_joints()[0].double().numpy()
-    jerk = np.linalg.norm(pos[3:] - 3 * pos[2:-1] + 3 * pos[1:-2] - pos[:-3], axis=-1) * motion.fps ** 3 / 100
-    per_joint = jerk.mean(axis=0)
+    per_joint = jerk(motion.global_joints()[0], float(motion.fps)).mean(dim=0) / JITTER_UNIT
     j = int(per_joint.argmax())
     return {"joint": skeleton.JOINT_NAMES[j], "jitter": float(per_joint[j])}
 
