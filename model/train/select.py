@@ -5,7 +5,7 @@
 
 A candidate is a run folder (its latest checkpoint is exported, raw or EMA as ``export_checkpoint`` picks, to
 ``--out/NAME.safetensors`` + ``.json``, the pair that goes to ``assets/``) or a weights file (scored as it is,
-e.g. the bundle the arms started from). The rule, fixed before each comparison since session 17: **the lowest
+e.g. the bundle the arms started from). The rule, fixed before each comparison: **the lowest
 mean MPJPE over the ``--data`` splits** (default Bandai-2 and Bandai-1 validation, every take), 5 steps, seed
 0. The 128 fixed windows a training log prints are too few to separate arms 0.01-0.05 cm apart.
 
