@@ -315,6 +315,11 @@ def result_json(result: dict[str, float]) -> dict[str, Any]:
             for k in metrics.RESULT_KEYS}
 
 
+def grouped_json(grouped: dict[str, dict[str, dict[str, float]]]) -> dict[str, dict[str, Any]]:
+    """{key: {group: metrics}} (``groups.group_metrics`` per key) -> the ``groups`` entry of a result JSON."""
+    return {k: {g: result_json(m) for g, m in by.items()} for k, by in grouped.items()}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m model.eval", description=__doc__.split("\n\n")[0])
     p.add_argument("--weights", action="append", default=[], metavar="W",
@@ -407,7 +412,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.json:
         out = {n: result_json(r.metrics) for n, r in results.items()}
         for n in out if args.group else ():
-            out[n]["groups"] = {k: {g: result_json(m) for g, m in by.items()} for k, by in grouped[n].items()}
+            out[n]["groups"] = grouped_json(grouped[n])
         payload = next(iter(out.values())) if len(out) == 1 else out
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(payload, indent=2) + "\n")

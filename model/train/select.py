@@ -79,8 +79,7 @@ def score(weights: Path, data: list[str], *, cache: str | None = None, steps: in
         r = evaluate.evaluate_takes(method, takes, steps=steps, seed=seed, progress=progress,
                                     desc=f"{desc} {spec}".strip())
         res = evaluate.result_json(r.metrics)
-        res["groups"] = {k: {g: evaluate.result_json(m) for g, m in groups.group_metrics(r.per_sequence, k, seen).items()}
-                         for k in GROUPS}
+        res["groups"] = evaluate.grouped_json({k: groups.group_metrics(r.per_sequence, k, seen) for k in GROUPS})
         out[spec] = res
     return out
 
