@@ -108,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     paths = [Path(p).expanduser() for p in args.weights]
     if out.suffix != ".safetensors":
         ap.error(f"--out {out}: must end in .safetensors")
-    if out in paths or (args.parent and out == Path(args.parent).expanduser()):
+    inputs = [p.resolve() for p in paths] + ([Path(args.parent).expanduser().resolve()] if args.parent else [])
+    if out.resolve() in inputs:
         ap.error(f"--out {out}: would overwrite an input")
     try:
         ck, meta = average(paths, Path(args.parent).expanduser() if args.parent else None)

@@ -73,3 +73,5 @@ def test_files_that_cannot_be_averaged_are_named(arms, tmp_path, capsys):
     assert "error: " in capsys.readouterr().err and not out.exists()
     with pytest.raises(SystemExit):
         average.main([str(a), str(b), "--out", str(a)])
+    with pytest.raises(SystemExit):  # the same file by another spelling
+        average.main([str(a), str(b), "--out", str(tmp_path / "x" / ".." / "b.safetensors")])
