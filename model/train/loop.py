@@ -198,6 +198,14 @@ def trained_seconds(history: list) -> float:
     return max([h.get("time", 0.0) for h in history] or [0.0])
 
 
+def cpu_seconds(history: list, threads: int) -> float:
+    """CPU seconds behind a run's history: the process CPU time each session recorded ("cpu"), which does
+    not count minutes the process sat stopped or waiting for a core; a history from before it was recorded
+    counts its wall-clock seconds times `threads` (an upper bound), as its CPU-hours always did."""
+    cpu = [h["cpu"] for h in history if "cpu" in h]
+    return max(cpu) if cpu else trained_seconds(history) * threads
+
+
 def learning_rate(progress: float, step: int, peak: float, warmup: int, schedule: str, floor: float = 0.02) -> float:
     """Linear warm-up over `warmup` steps, then constant or cosine decay to floor*peak at progress 1."""
     w = min(1.0, (step + 1) / warmup) if warmup > 0 else 1.0
@@ -472,11 +480,11 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--lr-scale: {e} in this {args.config} network")
     diffusion = Diffusion()
     history: list = []
-    elapsed0 = 0.0
+    elapsed0 = cpu0 = 0.0
     if ckpt_path.exists():
         ema = EMA(model, args.ema)
         step, mean, std, history = load_checkpoint(ckpt_path, model, ema, opt, grown_from)
-        elapsed0 = trained_seconds(history)
+        elapsed0, cpu0 = trained_seconds(history), cpu_seconds(history, args.threads or torch.get_num_threads())
         print(f"resumed from {ckpt_path} at step {step} ({elapsed0 / 60:.1f} min trained)"
               + (f", the network changed by --set {' '.join(args.set)}" if grown_from else ""))
     elif init is not None:
@@ -487,6 +495,7 @@ def main(argv: list[str] | None = None) -> int:
         mean, std = init.mean.cpu(), init.std.cpu()
         step = int(init.meta.get("steps", 0))
         elapsed0 = float(init.meta.get("train_minutes", 0.0)) * 60
+        cpu0 = float(init.meta.get("cpu_hours", 0.0)) * 3600
         ema = EMA(model, args.ema)
         print(f"initialised from {args.init} (step {step}); optimiser restarts")
     else:
@@ -501,9 +510,9 @@ def main(argv: list[str] | None = None) -> int:
     if init is not None:  # the starting file's own segments, so the provenance stays whole
         history.extend({"segment": s.get("recipe"), "step": s["from_step"]}
                        for s in init.meta.get("segments", []) if "from_step" in s)
-    history.append({"segment": recipe(vars(args), datasets), "step": step, "time": elapsed0})
+    history.append({"segment": recipe(vars(args), datasets), "step": step, "time": elapsed0, "cpu": cpu0})
 
-    t0 = time.time()
+    t0, c0 = time.time(), time.process_time()
     last_val = last_ckpt = t0
 
     def progress() -> float:
@@ -514,7 +523,8 @@ def main(argv: list[str] | None = None) -> int:
     def validate() -> None:
         m = window_metrics(model, diffusion, metric_batches, mean, std, device)
         each = {d: window_metrics(model, diffusion, b, mean, std, device)["mpjpe"] for d, b in per_dataset.items()}
-        history.append({"step": step, "time": elapsed0 + time.time() - t0, "val_mpjpe": m["mpjpe"],
+        history.append({"step": step, "time": elapsed0 + time.time() - t0, "cpu": cpu0 + time.process_time() - c0,
+                        "val_mpjpe": m["mpjpe"],
                         "val_mpjre": m["mpjre"], "val_jitter": m["jitter"], "lr": opt.param_groups[0]["lr"],
                         **{f"val_mpjpe_{d}": v for d, v in each.items()}})
         tqdm.write(f"step {step} ({(elapsed0 + time.time() - t0) / 60:.1f} min): val MPJPE {m['mpjpe']:.2f} cm, "
@@ -544,7 +554,8 @@ def main(argv: list[str] | None = None) -> int:
             bar.set_postfix(loss=f"{running:.4f}", refresh=False)
             now = time.time()
             if step % 50 == 0:
-                history.append({"step": step, "loss": running, "time": elapsed0 + now - t0})
+                history.append({"step": step, "loss": running, "time": elapsed0 + now - t0,
+                                "cpu": cpu0 + time.process_time() - c0})
             if step % args.val_every == 0:
                 history.append({"step": step, "val": validation_loss(model, diffusion, val_batches, mean, std, device)})
             if now - last_val > args.val_minutes * 60:
@@ -681,10 +692,11 @@ def segments(history: list, final_step: int) -> list[dict]:
 
 def run_meta(args: dict, datasets, step: int, minutes: float, choice: dict, history: list | None = None) -> dict:
     """Provenance stored in exported weights: data, licence, recipe (the last segment's, and every
-    segment's under "segments"), steps, CPU-hours."""
+    segment's under "segments"), steps, wall-clock minutes and CPU-hours (cpu_seconds)."""
     threads = args.get("threads") or torch.get_num_threads()
+    cpu = cpu_seconds(history, threads) if history else minutes * 60 * threads
     return {"data": data_note(datasets), "licence": "CC BY-NC 4.0 (non-commercial)", "licence_note": LICENCE_NOTE,
-            "steps": step, "train_minutes": minutes, "cpu_hours": round(minutes / 60 * threads, 2),
+            "steps": step, "train_minutes": minutes, "cpu_hours": round(cpu / 3600, 2),
             "threads": threads, **{k: args.get(k) for k in RECIPE_KEYS}, **choice,
             "segments": segments(history or [], step)}
 

@@ -74,6 +74,11 @@ def test_train_resume_export(tmp_path, samples_dir, monkeypatch, capsys):
         with pytest.raises(SystemExit):
             train.main(more + ["--steps", "8", "--share", *bad])
     assert meta["steps"] == 7 and meta["init"] == str(out / "final.safetensors") and meta["cpu_hours"] >= 0
+    # CPU-hours are the process time recorded in the history, carried over from the --init file's
+    hist = train.load_run(out2).history
+    cpu = [h["cpu"] for h in hist if "cpu" in h]
+    assert cpu == sorted(cpu) and cpu[0] == pytest.approx(info["meta"]["cpu_hours"] * 3600)
+    assert meta["cpu_hours"] == round(train.cpu_seconds(hist, 1) / 3600, 2)
     assert read_info(out2 / "final.safetensors")["config"] == read_info(out / "final.safetensors")["config"]
     # resuming a run begun with --init keeps the checkpoint's network (it once rebuilt the default `mmd`
     # config and failed loading the checkpoint); asking for another network is one clear error, nothing written
@@ -145,6 +150,19 @@ def test_segments_of_an_older_history_start_with_the_unrecorded_steps():
                                          {"from_step": 100, "to_step": 150, "recipe": {"lr": 1e-4}},
                                          {"from_step": 150, "to_step": 180, "recipe": {"lr": 5e-5}}]
     assert train.segments([], 0) == [{"from_step": 0, "to_step": 0, "recipe": None}]
+
+
+def test_cpu_seconds_are_the_recorded_process_time_else_the_wall_clock_times_threads():
+    old = [{"segment": None, "step": 0, "time": 0.0}, {"step": 50, "loss": 1.0, "time": 600.0}]
+    assert train.cpu_seconds(old, 2) == 1200.0  # before process time was recorded: the upper bound it always was
+    # a resume records where it starts ("cpu" of the segment mark) and counts the process time from there, so a
+    # stretch the process sat stopped (kill -STOP) adds wall-clock seconds but no CPU seconds
+    resumed = old + [{"segment": {}, "step": 50, "time": 600.0, "cpu": 1200.0},
+                     {"step": 100, "loss": 0.9, "time": 1800.0, "cpu": 1500.0}]
+    assert train.cpu_seconds(resumed, 1) == 1500.0 and train.trained_seconds(resumed) == 1800.0
+    assert train.cpu_seconds([], 1) == 0.0
+    meta = train.run_meta({"threads": 1}, ["bandai2"], 100, 30.0, {}, resumed)
+    assert (meta["train_minutes"], meta["cpu_hours"]) == (30.0, round(1500 / 3600, 2))
 
 
 def test_lr_scale_puts_a_prefix_in_its_own_group_at_its_factor():
