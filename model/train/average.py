@@ -51,16 +51,17 @@ def check_continues(parent: dict, meta: dict, path: Path) -> None:
 
 def soup_meta(metas: list[dict], names: list[str], parent: dict | None) -> dict:
     """Provenance of the average: the training behind it (the parent once, each ingredient's own part on top),
-    the recipe keys the ingredients share, and each ingredient's figures."""
+    the recipe keys the ingredients share, and each ingredient's figures with the keys where they differ."""
     base = {k: (parent or {}).get(k, 0) for k in TOTALS}
     totals = {k: base[k] + sum(m.get(k, 0) - base[k] for m in metas) for k in TOTALS}
     totals["train_minutes"] = round(totals["train_minutes"], 1)
     totals["cpu_hours"] = round(totals["cpu_hours"], 2)
     skip = set(TOTALS) | set(PROVENANCE) | {"segments", "weights", "val_mpjpe_raw", "val_mpjpe_ema"}
     shared = {k: v for k, v in metas[0].items() if k not in skip and all(m.get(k) == v for m in metas[1:])}
+    differ = sorted({k for m in metas for k in m} - skip - set(shared))  # e.g. the A/B's lever: lr, batch
     out = {**{k: metas[0][k] for k in PROVENANCE if k in metas[0]}, **totals, **shared,
            "weights": f"uniform average of {len(metas)}",
-           "ingredients": [{"file": n, **{k: m.get(k) for k in (*TOTALS, "lr", "weights")}}
+           "ingredients": [{"file": n, **{k: m.get(k) for k in (*TOTALS, *differ, "weights")}}
                            for n, m in zip(names, metas)]}
     if parent is not None:
         out["parent"] = {k: parent.get(k) for k in TOTALS}

@@ -32,7 +32,7 @@ def arms(tmp_path):
     parent = _weights(tmp_path / "parent.safetensors", 0, {"data": DATA, "steps": 100, "train_minutes": 60.0,
                                                             "cpu_hours": 1.0, "segments": PARENT_SEGMENTS})
     a = _weights(tmp_path / "a.safetensors", 1, _arm(160, 90.0, 1e-4))
-    b = _weights(tmp_path / "b.safetensors", 2, _arm(150, 84.0, 2e-4))
+    b = _weights(tmp_path / "b.safetensors", 2, {**_arm(150, 84.0, 2e-4), "batch": 64})
     return parent, a, b
 
 
@@ -47,8 +47,10 @@ def test_the_average_is_the_mean_of_the_weights_and_counts_the_parent_once(arms,
     meta = read_info(out)["meta"]
     # the parent's 100 steps / 60 min once, the arms' own 60 + 50 steps and 30 + 24 min on top
     assert (meta["steps"], meta["train_minutes"], meta["cpu_hours"]) == (210, 114.0, 1.9)
-    assert meta["batch"] == 32 and "lr" not in meta  # shared recipe keys kept, differing ones only per ingredient
-    assert [i["lr"] for i in meta["ingredients"]] == [1e-4, 2e-4] and meta["parent"]["steps"] == 100
+    # shared recipe keys kept once, the differing ones (the A/B's levers) only per ingredient
+    assert meta["threads"] == 1 and meta["licence"] == "CC BY-NC 4.0" and "lr" not in meta and "batch" not in meta
+    assert [(i["lr"], i["batch"]) for i in meta["ingredients"]] == [(1e-4, 32), (2e-4, 64)]
+    assert meta["parent"]["steps"] == 100
     assert meta["data"] == DATA and meta["weights"] == "uniform average of 2"
     assert json.loads((tmp_path / "soup.json").read_text())["meta"] == meta
 
