@@ -12,7 +12,8 @@ often at least as good as either (Wortsman et al. 2022, "Model soups"). Whether 
 Every ingredient must have the same config, normalisation and data; with ``--parent``, each must continue it
 (the parent's training segments are a prefix of the ingredient's). The provenance counts the parent's steps
 and CPU time once and every ingredient's own continuation on top (``steps``, ``train_minutes``,
-``cpu_hours``: the training behind the file), and lists the ingredients.
+``cpu_hours``: the training behind the file), and lists the ingredients; its ``segments`` are the parent's plus
+one for the average, so a later run can ``--init`` from it and a later average take it as ``--parent``.
 """
 from __future__ import annotations
 
@@ -24,6 +25,7 @@ import torch
 
 from ..errors import WeightsError
 from ..nn.weights import Checkpoint, load_weights, save_weights
+from .loop import RECIPE_KEYS
 
 TOTALS = ("steps", "train_minutes", "cpu_hours")
 PROVENANCE = ("data", "licence", "licence_note", "threads")  # the same in every ingredient, copied once
@@ -65,7 +67,26 @@ def soup_meta(metas: list[dict], names: list[str], parent: dict | None) -> dict:
                            for n, m in zip(names, metas)]}
     if parent is not None:
         out["parent"] = {k: parent.get(k) for k in TOTALS}
+    out["segments"] = soup_segments(metas, parent, out)
     return out
+
+
+def soup_segments(metas: list[dict], parent: dict | None, soup: dict) -> list[dict]:
+    """The training history the average carries on, so that it can be a ``--parent`` or an ``--init`` in turn:
+    the part every ingredient shares (the parent's segments, else their common prefix), then one segment up to
+    the soup's step count whose recipe is the average: the shared recipe keys and the ingredients."""
+    if parent is not None:
+        shared = list(parent.get("segments") or [])
+    else:
+        lists = [m.get("segments") or [] for m in metas]
+        shared = []
+        for seg in lists[0]:
+            if not all(len(other) > len(shared) and other[len(shared)] == seg for other in lists[1:]):
+                break
+            shared.append(seg)
+    start = shared[-1]["to_step"] if shared else 0
+    recipe = {"average": soup["ingredients"], **{k: v for k, v in soup.items() if k in RECIPE_KEYS}}
+    return [*shared, {"from_step": start, "to_step": soup["steps"], "recipe": recipe}]
 
 
 def average(paths: list[Path], parent: Path | None = None) -> tuple[Checkpoint, dict]:

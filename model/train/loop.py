@@ -508,8 +508,7 @@ def main(argv: list[str] | None = None) -> int:
     g = torch.Generator().manual_seed(args.seed + step)
     start_step = step
     if init is not None:  # the starting file's own segments, so the provenance stays whole
-        history.extend({"segment": s.get("recipe"), "step": s["from_step"]}
-                       for s in init.meta.get("segments", []) if "from_step" in s)
+        history.extend(inherited_marks(init.meta))
     history.append({"segment": recipe(vars(args), datasets), "step": step, "time": elapsed0, "cpu": cpu0})
 
     t0, c0 = time.time(), time.process_time()
@@ -674,6 +673,12 @@ RECIPE_KEYS = ("batch", "lr", "schedule", "warmup", "timesteps", "t_spread", "fk
 def recipe(args: dict, datasets) -> dict:
     """What one training process ran with (a segment of a run: each resume may change the rate or the data)."""
     return {"datasets": list(datasets), "minutes": args.get("minutes"), **{k: args.get(k) for k in RECIPE_KEYS}}
+
+
+def inherited_marks(meta: dict) -> list[dict]:
+    """The history marks of the segments a weights file carries: a run started from it (``--init``) begins
+    its own history with them, so its export's segments start with the file's."""
+    return [{"segment": s.get("recipe"), "step": s["from_step"]} for s in meta.get("segments", []) if "from_step" in s]
 
 
 def segments(history: list, final_step: int) -> list[dict]:

@@ -7,7 +7,7 @@ import torch
 from model.errors import WeightsError
 from model.nn.network import build_denoiser, named_config
 from model.nn.weights import load_weights, read_info, save_weights
-from model.train import average
+from model.train import average, loop
 
 PARENT_SEGMENTS = [{"from_step": 0, "to_step": 100, "recipe": {"lr": 1e-4}}]
 DATA = "Bandai Namco Research Motion Dataset 2 (splits/bandai_train.txt)"
@@ -53,6 +53,30 @@ def test_the_average_is_the_mean_of_the_weights_and_counts_the_parent_once(arms,
     assert meta["parent"]["steps"] == 100
     assert meta["data"] == DATA and meta["weights"] == "uniform average of 2"
     assert json.loads((tmp_path / "soup.json").read_text())["meta"] == meta
+
+
+def test_the_average_carries_the_parents_segments_so_it_can_be_a_parent_in_turn(arms, tmp_path):
+    parent, a, b = arms
+    soup = tmp_path / "soup.safetensors"
+    assert average.main([str(a), str(b), "--parent", str(parent), "--out", str(soup)]) == 0
+    meta = read_info(soup)["meta"]
+    assert meta["segments"][:-1] == PARENT_SEGMENTS
+    last = meta["segments"][-1]
+    assert (last["from_step"], last["to_step"]) == (100, 210)
+    assert [(i["file"], i["batch"]) for i in last["recipe"]["average"]] == [("a.safetensors", 32), ("b.safetensors", 64)]
+    assert "lr" not in last["recipe"] and "batch" not in last["recipe"]  # the arms differ in both
+    # next session's arms start from the soup (model.train --init): their exports' segments start with its own
+    children = []
+    for i, lr in enumerate((1e-4, 3e-4)):
+        history = [*loop.inherited_marks(meta), {"segment": {"lr": lr}, "step": 210}]
+        child = {**_arm(260 + i, 30.0, lr), "segments": loop.segments(history, 260 + i)}
+        children.append(_weights(tmp_path / f"child{i}.safetensors", 5 + i, child))
+    out = tmp_path / "soup2.safetensors"
+    assert average.main([*map(str, children), "--parent", str(soup), "--out", str(out)]) == 0
+    assert read_info(out)["meta"]["segments"][:-1] == meta["segments"]
+    # without --parent the shared part is the ingredients' common prefix
+    _, meta3 = average.average([a, b])
+    assert meta3["segments"][:-1] == PARENT_SEGMENTS
 
 
 def test_files_that_cannot_be_averaged_are_named(arms, tmp_path, capsys):
