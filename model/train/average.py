@@ -78,12 +78,11 @@ def soup_segments(metas: list[dict], parent: dict | None, soup: dict) -> list[di
     if parent is not None:
         shared = list(parent.get("segments") or [])
     else:
-        lists = [m.get("segments") or [] for m in metas]
         shared = []
-        for seg in lists[0]:
-            if not all(len(other) > len(shared) and other[len(shared)] == seg for other in lists[1:]):
+        for segs in zip(*(m.get("segments") or [] for m in metas)):  # up to the shortest list
+            if any(s != segs[0] for s in segs[1:]):
                 break
-            shared.append(seg)
+            shared.append(segs[0])
     start = shared[-1]["to_step"] if shared else 0
     recipe = {"average": soup["ingredients"], **{k: v for k, v in soup.items() if k in RECIPE_KEYS}}
     return [*shared, {"from_step": start, "to_step": soup["steps"], "recipe": recipe}]
