@@ -29,6 +29,7 @@ from .loop import RECIPE_KEYS
 
 TOTALS = ("steps", "train_minutes", "cpu_hours")
 PROVENANCE = ("data", "licence", "licence_note", "threads")  # the same in every ingredient, copied once
+NESTED = ("ingredients", "parent")  # an ingredient that is itself an average: its provenance stays with it
 
 
 def check_compatible(first: Checkpoint, other: Checkpoint, path: Path) -> None:
@@ -59,7 +60,8 @@ def soup_meta(metas: list[dict], names: list[str], parent: dict | None) -> dict:
     totals["train_minutes"] = round(totals["train_minutes"], 1)
     totals["cpu_hours"] = round(totals["cpu_hours"], 2)
     skip = set(TOTALS) | set(PROVENANCE) | {"segments", "weights", "val_mpjpe_raw", "val_mpjpe_ema"}
-    shared = {k: v for k, v in metas[0].items() if k not in skip and all(m.get(k) == v for m in metas[1:])}
+    shared = {k: v for k, v in metas[0].items()
+              if k not in skip and k not in NESTED and all(m.get(k) == v for m in metas[1:])}
     differ = sorted({k for m in metas for k in m} - skip - set(shared))  # e.g. the A/B's lever: lr, batch
     out = {**{k: metas[0][k] for k in PROVENANCE if k in metas[0]}, **totals, **shared,
            "weights": f"uniform average of {len(metas)}",

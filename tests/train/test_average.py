@@ -79,6 +79,26 @@ def test_the_average_carries_the_parents_segments_so_it_can_be_a_parent_in_turn(
     assert meta3["segments"][:-1] == PARENT_SEGMENTS
 
 
+def test_an_ingredient_that_is_an_average_keeps_its_own_provenance(arms, tmp_path):
+    parent, a, b = arms
+    soup = tmp_path / "soup.safetensors"
+    assert average.main([str(a), str(b), "--parent", str(parent), "--out", str(soup)]) == 0
+    # two averages of the same arms, averaged without --parent: the result claims no parent of its own,
+    # each ingredient carries the average it is (its ingredients, its parent)
+    twin = tmp_path / "twin.safetensors"
+    assert average.main([str(a), str(b), "--parent", str(parent), "--out", str(twin)]) == 0
+    _, meta = average.average([soup, twin])
+    assert "parent" not in meta
+    assert [i["file"] for i in meta["ingredients"]] == ["soup.safetensors", "twin.safetensors"]
+    for ing in meta["ingredients"]:
+        assert [x["file"] for x in ing["ingredients"]] == ["a.safetensors", "b.safetensors"]
+        assert ing["parent"]["steps"] == 100
+    # an average beside a plain arm, both continuing the parent: the arm has no nested provenance
+    _, meta = average.average([soup, a], parent)
+    assert meta["parent"]["steps"] == 100
+    assert meta["ingredients"][0]["parent"]["steps"] == 100 and meta["ingredients"][1]["parent"] is None
+
+
 def test_files_that_cannot_be_averaged_are_named(arms, tmp_path, capsys):
     parent, a, b = arms
     other_cfg = _weights(tmp_path / "wide.safetensors", 3, _arm(150, 84.0, 2e-4),
