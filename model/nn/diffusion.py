@@ -3,7 +3,10 @@
 Training regresses x0 (MSE) at timesteps drawn either uniformly from the 1000-step schedule (the
 authors' recipe) or from the few timesteps the K-step sampler visits (``timesteps="sampler"``, optionally
 spread by +-``spread`` around each): at a CPU budget the second converges ~2x faster per step, because
-every update is spent on the inputs the model will actually see at inference. Sampling uses K of
+every update is spent on the inputs the model will actually see at inference. ``chain=P`` goes one step
+further: a fraction P of the windows gets the input the K-step sampler at temperature 0 would feed the
+model at that step (zeros at the first, then the posterior mean of each step from the model's own x0
+prediction, computed without gradient), not the forward process's noisy x0. Sampling uses K of
 those steps (K = 5 gives timesteps 800, 600, 400, 200, 0) as ancestral DDPM on the respaced schedule,
 or deterministic DDIM (eta = 0). Randomness comes only from the generators passed in, so a run is
 reproducible from its seed.
@@ -60,17 +63,49 @@ class Diffusion:
         return t.clamp(0, self.num_steps - 1)
 
     def training_loss(self, model: Denoiser, x0: Tensor, sparse: Tensor, generator: torch.Generator | None = None,
-                      *, timesteps: str = "uniform", sampler_steps: int = 5, spread: int = 0,
+                      *, timesteps: str = "uniform", sampler_steps: int = 5, spread: int = 0, chain: float = 0.0,
                       aux: Callable[[Tensor, Tensor], Tensor] | None = None) -> Tensor:
         """MSE between the model's x0 prediction and x0 (+ ``aux(pred, x0)``, e.g. FK position terms)."""
         b = x0.shape[0]
         t = self.training_timesteps(b, timesteps, sampler_steps, spread, generator).to(x0.device)
         noise = torch.randn(x0.shape, generator=generator, device="cpu", dtype=x0.dtype).to(x0.device)
-        pred = model(self.q_sample(x0, t, noise), t, sparse)
+        x_t = self.q_sample(x0, t, noise)
+        if chain:
+            if timesteps != "sampler" or spread:
+                raise OptionError("chain needs timesteps='sampler' without spread (the sampler's own timesteps)")
+            pick = (torch.rand(b, generator=generator) < chain).to(x0.device)
+            if pick.any():
+                x_t = x_t.clone()
+                x_t[pick] = self.sampler_inputs(model, sparse[pick], t[pick], x0.shape[-1], sampler_steps).to(x_t.dtype)
+        pred = model(x_t, t, sparse)
         loss = torch.mean((pred.float() - x0) ** 2)
         if aux is not None:
             loss = loss + aux(pred.float(), x0)
         return loss
+
+    @torch.no_grad()
+    def sampler_inputs(self, model: Denoiser, sparse: Tensor, t: Tensor, pose_dim: int, steps: int = 5) -> Tensor:
+        """(B, T, pose_dim) float32 x_t that the K-step sampler at temperature 0 feeds the model at each
+        window's timestep ``t`` (B,), one of its own: zeros at the first step, then each step's posterior mean
+        from the model's x0 prediction. The windows share the chain up to the deepest step any of them needs."""
+        ts = respaced_timesteps(steps, self.num_steps)
+        depth = torch.tensor([ts.index(int(v)) for v in t.tolist()], device=t.device)
+        x = torch.zeros(sparse.shape[:2] + (pose_dim,), device=sparse.device)
+        for i in range(int(depth.max()) if len(depth) else 0):
+            live = depth > i
+            x_i = x[live]
+            tt = torch.full((len(x_i),), ts[i], dtype=torch.long, device=t.device)
+            x0 = model(x_i.to(sparse.dtype), tt, sparse[live]).float()
+            c0, ct, _ = self.posterior(ts[i], ts[i + 1])
+            x[live] = c0 * x0 + ct * x_i
+        return x
+
+    def posterior(self, t: int, t_prev: int) -> tuple[float, float, float]:
+        """q(x_prev | x_t, x0) of the respaced chain: x_prev = c0 x0 + ct x_t + sqrt(var) noise."""
+        ab, ab_prev = float(self.alphas_cumprod[t]), float(self.alphas_cumprod[t_prev])
+        beta = 1 - ab / ab_prev
+        return (math.sqrt(ab_prev) * beta / (1 - ab), math.sqrt(1 - beta) * (1 - ab_prev) / (1 - ab),
+                beta * (1 - ab_prev) / (1 - ab))
 
     # ------------------------------------------------------------------ sampling
     @torch.no_grad()
@@ -102,9 +137,6 @@ class Diffusion:
                 eps = (x - math.sqrt(ab) * x0) / math.sqrt(1 - ab)
                 x = math.sqrt(ab_prev) * x0 + math.sqrt(1 - ab_prev) * eps
             else:  # posterior q(x_prev | x_t, x0) of the respaced chain
-                beta = 1 - ab / ab_prev
-                c0 = math.sqrt(ab_prev) * beta / (1 - ab)
-                ct = math.sqrt(1 - beta) * (1 - ab_prev) / (1 - ab)
-                var = beta * (1 - ab_prev) / (1 - ab)
+                c0, ct, var = self.posterior(t, ts[i + 1])
                 x = c0 * x0 + ct * x + math.sqrt(var) * noise[i + 1]
         return x0

@@ -303,7 +303,7 @@ def parse_lr_scale(items: list[str]) -> dict[str, float]:
 
 def train_step(model, opt: torch.optim.Optimizer, diffusion: Diffusion, x0: Tensor, sparse: Tensor,
                generator: torch.Generator, *, timesteps: str = "sampler", sampler_steps: int = 5, spread: int = 0,
-               aux=None, bf16: bool = False, clip: float = 1.0) -> float:
+               chain: float = 0.0, aux=None, bf16: bool = False, clip: float = 1.0) -> float:
     """One AdamW step on a batch (what `main` runs and `model.bench`'s train section times); returns the loss.
 
     ``bf16``: forward and loss under CPU/CUDA bf16 autocast (weights, optimiser state and the loss
@@ -312,7 +312,7 @@ def train_step(model, opt: torch.optim.Optimizer, diffusion: Diffusion, x0: Tens
     ctx = torch.autocast(x0.device.type, dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
     with ctx:
         loss = diffusion.training_loss(model, x0, sparse, generator=generator, timesteps=timesteps,
-                                       sampler_steps=sampler_steps, spread=spread, aux=aux)
+                                       sampler_steps=sampler_steps, spread=spread, chain=chain, aux=aux)
     opt.zero_grad(set_to_none=True)
     loss.backward()
     torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
@@ -347,6 +347,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--timesteps", choices=("sampler", "uniform"), default="sampler",
                     help="sampler: train at the K-step sampler's timesteps (800, 600, 400, 200, 0); uniform: 0..999")
     ap.add_argument("--t-spread", type=int, default=0, help="with --timesteps sampler, draw t within +-this")
+    ap.add_argument("--chain", type=float, default=0.0, metavar="P",
+                    help="share of the windows whose x_t is what the sampler at temperature 0 would feed the model "
+                         "at that step (its own no-grad predictions; needs --timesteps sampler, no --t-spread); 0: off")
     ap.add_argument("--fk-pos", type=float, default=0.0, help="weight of the FK joint-position L1 loss (m)")
     ap.add_argument("--fk-vel", type=float, default=0.0, help="weight of the FK joint-velocity L1 loss (m/s)")
     ap.add_argument("--fk-hand", type=float, default=0.0,
@@ -411,6 +414,10 @@ def main(argv: list[str] | None = None) -> int:
 
     if not args.data:
         ap.error("--data is required for training")
+    if not 0 <= args.chain <= 1:
+        ap.error(f"--chain takes a share in 0..1, got {args.chain:g}")
+    if args.chain and (args.timesteps != "sampler" or args.t_spread):
+        ap.error("--chain needs --timesteps sampler without --t-spread (the sampler's own timesteps)")
     from ..corpus.dataset import WindowSampler, read_splits
     from ..nn.inference import resolve_device
 
@@ -543,7 +550,7 @@ def main(argv: list[str] | None = None) -> int:
             sparse, pose, _ = model_frame(cfg.canonical, *sampler.sample())
             x0 = ((pose.to(device) - mean_d) / std_d)
             lv = train_step(model, opt, diffusion, x0, sparse.to(device), g, timesteps=args.timesteps,
-                            sampler_steps=cfg.steps, spread=args.t_spread, aux=aux, bf16=args.bf16)
+                            sampler_steps=cfg.steps, spread=args.t_spread, chain=args.chain, aux=aux, bf16=args.bf16)
             ema.update(model)
             step += 1
             if not math.isfinite(lv):
@@ -665,7 +672,7 @@ def dataset_windows(data, split: str, datasets, window: int, n: int,
     return out
 
 
-RECIPE_KEYS = ("batch", "lr", "schedule", "warmup", "timesteps", "t_spread", "fk_pos", "fk_vel", "fk_hand", "fk_head",
+RECIPE_KEYS = ("batch", "lr", "schedule", "warmup", "timesteps", "t_spread", "chain", "fk_pos", "fk_vel", "fk_hand", "fk_head",
                "weight_decay", "ema", "config", "set", "init", "bf16", "mirror", "share", "lr_scale",
                "take_balance", "pad_short", "speed", "speed_p")
 

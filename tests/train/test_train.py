@@ -125,6 +125,14 @@ def test_train_resume_export(tmp_path, samples_dir, monkeypatch, capsys):
     with pytest.raises(SystemExit):
         train.main(grown + ["--out", str(tmp_path / "changed"), "--steps", "6", "--set", "latent=32"])
     assert not (tmp_path / "changed" / "checkpoint.safetensors").exists()
+    # --chain: a share of the windows gets the sampler's own inputs; out of range or with timesteps the
+    # sampler never visits it is a usage error before anything is written
+    for bad in (["--chain", "1.5"], ["--chain", "0.5", "--t-spread", "20"], ["--chain", "0.5", "--timesteps", "uniform"]):
+        with pytest.raises(SystemExit):
+            train.main(grown + ["--out", str(tmp_path / "chain_bad"), "--steps", "3", *bad])
+    assert not (tmp_path / "chain_bad").exists()
+    assert train.main(grown + ["--out", str(tmp_path / "chain"), "--steps", "3", "--chain", "0.5"]) == 0
+    assert read_info(tmp_path / "chain" / "final.safetensors")["meta"]["segments"][-1]["recipe"]["chain"] == 0.5
     # a model in the window frame trains, resumes and runs the same way; the frame is in its file
     out3 = tmp_path / "run3"
     canon = ["--config", "mmd_tiny", "--set", "canonical=true", "--data", str(cache), "--out", str(out3),
