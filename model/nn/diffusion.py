@@ -110,11 +110,13 @@ class Diffusion:
     # ------------------------------------------------------------------ sampling
     @torch.no_grad()
     def sample(self, model: Denoiser, sparse: Tensor, pose_dim: int, steps: int = 5, sampler: str = "ddpm",
-               noise: Tensor | None = None, generator: torch.Generator | None = None) -> Tensor:
+               noise: Tensor | None = None, generator: torch.Generator | None = None,
+               trace: list | None = None) -> Tensor:
         """Draw x0 for each window of ``sparse`` (B, T, 54) -> (B, T, pose_dim).
 
         ``noise`` (steps, B, T, pose_dim), if given, supplies the initial sample and the ancestral
         noise of every step (so each window's randomness can be fixed independently of batching).
+        ``trace``, if given, gets (t, x_t, x0) of every step: what the model was fed and what it predicted.
         """
         if sampler not in ("ddpm", "ddim"):
             raise OptionError(f"sampler must be 'ddpm' or 'ddim', got {sampler!r}")
@@ -130,6 +132,8 @@ class Diffusion:
         for i, t in enumerate(ts):
             tt = torch.full((b,), t, dtype=torch.long, device=sparse.device)
             x0 = model(x, tt, sparse)
+            if trace is not None:
+                trace.append((t, x, x0))
             if i == len(ts) - 1:
                 break
             ab, ab_prev = float(ab_all[t]), float(ab_all[ts[i + 1]])

@@ -163,34 +163,60 @@ def validation_loss(model, diffusion: Diffusion, batches: list[tuple[Tensor, Ten
 
 @torch.no_grad()
 def window_metrics(model, diffusion: Diffusion, batches: list[tuple[Tensor, Tensor]], mean, std, device,
-                   steps: int = 5, fps: float = 60.0) -> dict[str, float]:
+                   steps: int = 5, fps: float = 60.0, temperature: float = 1.0,
+                   per_step: bool = False) -> dict:
     """MPJPE (cm), MPJRE (deg) and jitter of the K-step sampler on fixed windows, fixed noise.
 
     Root translation from the tracked head as at inference, for prediction and ground truth alike
-    (the ground truth's head is exactly its FK head, so its root comes back unchanged).
+    (the ground truth's head is exactly its FK head, so its root comes back unchanged). ``temperature``
+    scales the sampler's noise (1: the training log's figure; 0: what the shipped weights run). With
+    ``per_step``, also "steps": each step's t, the MPJPE of its x0 prediction and the rms of the x_t it was
+    fed beside the rms the forward process gives at that t (what training showed the model).
     """
     from ..body import features
     from ..eval import metrics
     from ..body import skeleton
+    from ..nn.diffusion import respaced_timesteps
     model.eval()
     rest = skeleton.rest_joints("male")
     g = torch.Generator().manual_seed(4321)
+    ts = respaced_timesteps(steps, diffusion.num_steps)
     err, rot, jit, n = 0.0, 0.0, 0.0, 0
+    step_err, x_sq, x0_sq = [0.0] * len(ts), [0.0] * len(ts), [0.0] * len(ts)
+
+    def positions(x0, turn, head):
+        pred = pose_from_model_frame((x0.float() * std.to(device) + mean.to(device)).cpu(), turn)
+        for p6, h in zip(pred, head):
+            pr = features.pose_from_6d(p6)
+            yield pr, skeleton.forward_kinematics(pr, features.root_from_head(pr, h, rest), rest)[0]
+
     for sparse, pose in batches:
         seen, _, turn = model_frame(model.cfg.canonical, sparse)
-        x0 = diffusion.sample(model, seen.to(device), features.POSE_DIM, steps=steps, generator=g)
-        pred = pose_from_model_frame((x0.float() * std.to(device) + mean.to(device)).cpu(), turn)
+        noise = torch.randn((len(ts), *sparse.shape[:2], features.POSE_DIM), generator=g, dtype=seen.dtype)
+        trace = [] if per_step else None
+        x0 = diffusion.sample(model, seen.to(device), features.POSE_DIM, steps=steps, noise=noise * temperature,
+                              trace=trace)
         head = features.head_position(sparse)
-        for p6, g6, h in zip(pred, pose, head):
-            pr, gr = features.pose_from_6d(p6), features.pose_from_6d(g6)
-            pp = skeleton.forward_kinematics(pr, features.root_from_head(pr, h, rest), rest)[0]
-            gp = skeleton.forward_kinematics(gr, features.root_from_head(gr, h, rest), rest)[0]
+        truth = [(gr, skeleton.forward_kinematics(gr, features.root_from_head(gr, h, rest), rest)[0])
+                 for gr, h in ((features.pose_from_6d(g6), h) for g6, h in zip(pose, head))]
+        for (pr, pp), (gr, gp) in zip(positions(x0, turn, head), truth):
             err += metrics.position_error(pp, gp)
             rot += metrics.rotation_error(pr, gr)
             jit += metrics.jitter(pp, fps)
             n += 1
+        for i, (_, x_t, x0_i) in enumerate(trace or []):
+            step_err[i] += sum(metrics.position_error(pp, gp) for (_, pp), (_, gp) in zip(positions(x0_i, turn, head), truth))
+            x_sq[i] += float(x_t.float().pow(2).mean()) * len(x_t)
+            x0_sq[i] += float(x0_i.float().pow(2).mean()) * len(x_t)
     model.train()
-    return {"mpjpe": err / n, "mpjre": rot / n, "jitter": jit / n}
+    out: dict = {"mpjpe": err / n, "mpjre": rot / n, "jitter": jit / n}
+    if per_step:
+        ab = diffusion.alphas_cumprod
+        # the forward process's rms at t for an x0 of the predictions' rms: sqrt(ab x0^2 + 1 - ab)
+        out["steps"] = [{"t": t, "mpjpe": step_err[i] / n, "x_rms": math.sqrt(x_sq[i] / n),
+                         "forward_rms": math.sqrt(float(ab[t]) * x0_sq[i] / n + 1 - float(ab[t]))}
+                        for i, t in enumerate(ts)]
+    return out
 
 
 def trained_seconds(history: list) -> float:

@@ -276,6 +276,12 @@ def test_window_metrics_of_a_perfect_denoiser_are_zero(tmp_path, samples_dir, ca
             return target
     m = train.window_metrics(Perfect(), Diffusion(), batches, mean, std, "cpu")
     assert m["mpjpe"] < 1e-3 and m["mpjre"] < 1e-2
+    # per step: every step's x0 is perfect; at temperature 0 the first step is fed zeros, the later ones the
+    # noiseless posterior means, smaller than the forward process's noisy x_t
+    steps = train.window_metrics(Perfect(), Diffusion(), batches, mean, std, "cpu", temperature=0.0, per_step=True)
+    assert [s["t"] for s in steps["steps"]] == [800, 600, 400, 200, 0]
+    assert all(s["mpjpe"] < 1e-3 for s in steps["steps"]) and steps["steps"][0]["x_rms"] == 0.0
+    assert all(s["x_rms"] < s["forward_rms"] for s in steps["steps"][1:3])
     noisy = train.window_metrics(Zero(), Diffusion(), batches, mean, std, "cpu")
     assert noisy["mpjpe"] > 1.0
 
