@@ -74,8 +74,7 @@ class Diffusion:
             if timesteps != "sampler" or spread:
                 raise OptionError("chain needs timesteps='sampler' without spread (the sampler's own timesteps)")
             pick = (torch.rand(b, generator=generator) < chain).to(x0.device)
-            if pick.any():
-                x_t = x_t.clone()
+            if pick.any():  # x_t is q_sample's own new tensor: overwritten in place
                 x_t[pick] = self.sampler_inputs(model, sparse[pick], t[pick], x0.shape[-1], sampler_steps).to(x_t.dtype)
         pred = model(x_t, t, sparse)
         loss = torch.mean((pred.float() - x0) ** 2)
