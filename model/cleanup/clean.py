@@ -17,8 +17,9 @@ result) after, in this order:
    the floor), kept if they last 0.15 s; gaps under 0.1 s are closed. During a contact the ankle and
    the toe-base joint are pinned where the foot was on average (median), at most 3 cm above the floor
    and never below it; two-bone IK on the leg (hip -> knee -> ankle, the knee a hinge as the elbow) reaches
-   the ankle, the ankle turns to reach the toe. The pin blends in over the 0.1 s before a contact and
-   out over the 0.1 s after it. Out of contact the feet are only kept out of the floor.
+   the ankle, the ankle turns to reach the toe; where the pinned ankle is out of the leg's reach, the
+   heel lifts (the toe stays), held 0.2 s either side and eased over a 0.1 s Gaussian so it rises at
+   under 2 cm/s. The pin blends in over the 0.1 s before a contact and out over the 0.1 s after it. Out of contact the feet are only kept out of the floor.
 
 The floor is world z = ``floor`` (see calibrate.py). A foot joint's height above the floor with the
 foot flat is ``FLOOR_CLEARANCE`` (ankle 0.11 m, toe base 0.025 m, measured on the Bandai takes
@@ -48,6 +49,8 @@ FEET = ((7, 10), (8, 11))
 ARMS = ((16, 18, 20), (17, 19, 21))
 LEGS = ((1, 4, 7), (2, 5, 8))
 FLOOR_CLEARANCE = {7: 0.11, 8: 0.11, 10: 0.025, 11: 0.025}  # m above the floor with the foot flat (scale 1)
+HEEL_HOLD_S = 0.2  # s: a heel lifted for the leg's reach stays up this long either side of the need ...
+HEEL_EASE_S = 0.1  # s: ... and rises / falls over a Gaussian of this sigma (a lift, not a snap)
 
 
 @dataclass
@@ -524,9 +527,9 @@ def _plant_feet(local: np.ndarray, trans: np.ndarray, rest: np.ndarray, fps: flo
         arm = tgt[ankle] - tgt[toe]
         _, need = _reach_towards(tgt[toe], arm, pos[:, hip], pos[:, hip], reach)
         if (need > 0).any():  # lift slowly: the pelvis height jitters, a heel should not
-            win = max(1, int(round(0.2 * fps)))
+            win = max(1, int(round(HEEL_HOLD_S * fps)))
             held = np.array([need[max(0, i - win):i + win + 1].max() for i in range(len(need))])
-            lift = np.maximum(np.clip(_gauss(held, 0.05 * fps), 0.0, 1.0), need)
+            lift = np.maximum(np.clip(_gauss(held, HEEL_EASE_S * fps), 0.0, 1.0), need)
             tgt[ankle] = tgt[toe] + np.linalg.norm(arm, axis=-1, keepdims=True) * _slerp_dir(
                 _unit(arm), _unit(pos[:, hip] - tgt[toe]), lift)
         move = (w[:, 0] > 0) | (free[ankle][:, 2] < floor_h[ankle]) | (free[toe][:, 2] < floor_h[toe])

@@ -106,6 +106,20 @@ def test_feet_planted_on_the_floor_head_and_wrists_on_target(take, s):
     assert gt_pos.shape[0] == pos.shape[0]
 
 
+@pytest.mark.parametrize("bob", [0.0, 0.05])
+def test_a_heel_lifted_for_reach_rises_slowly(take, bob):
+    """Where the pelvis is a little too high for a planted foot (in the ground truth itself at a few
+    frames; a 5 cm bob over 0.1 s), the heel lifts and the toe stays: both feet stay under the
+    animator's 2 cm/s during their contacts (2.33 cm/s here with the earlier 0.05 s ease, 1.36 with 0.1 s)."""
+    trans = take.trans.double().clone()
+    trans[200:206, 2] += bob
+    m = Motion(take.local_rot.double(), trans, take.fps, scale=1.0)
+    fixed, report = clean_motion(m, targets_of(take))
+    assert report.contacts[:, 195:215].all()  # the bob happens with both feet down
+    after = cleanup_metrics(fixed, report.contacts, None)
+    assert after["contact_speed_cm_s"] < 2.0 and after["contact_toe_speed_cm_s"] < 0.01, after
+
+
 def test_limb_ik_flexes_the_middle_joint_about_its_own_hinge(take):
     """Where the limb is clearly bent in the model's pose, the elbow / knee only flexes about the axis it
     bends about (the limb's plane keeps its place on the upper bone); everywhere the end reaches the
