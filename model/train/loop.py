@@ -409,6 +409,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--val-every", type=int, default=250)
     ap.add_argument("--val-minutes", type=float, default=5.0, help="validation MPJPE every this many minutes")
     ap.add_argument("--val-windows", type=int, default=128)
+    ap.add_argument("--val-temperature", type=float, default=1.0, metavar="T",
+                    help="the sampler's noise scale of validation MPJPE and of the raw / EMA choice (1: the "
+                         "figure of every earlier log; 0: what the shipped weights run, the one --chain trains for)")
     ap.add_argument("--val-per-dataset", type=int, default=0, metavar="N",
                     help="with several datasets, also validation MPJPE on N fixed windows of each; 0: off")
     ap.add_argument("--ckpt-every", type=int, default=250)
@@ -553,13 +556,16 @@ def main(argv: list[str] | None = None) -> int:
         return (step - start_step) / max(1, args.steps - start_step)
 
     def validate() -> None:
-        m = window_metrics(model, diffusion, metric_batches, mean, std, device)
-        each = {d: window_metrics(model, diffusion, b, mean, std, device)["mpjpe"] for d, b in per_dataset.items()}
+        temp = args.val_temperature
+        m = window_metrics(model, diffusion, metric_batches, mean, std, device, temperature=temp)
+        each = {d: window_metrics(model, diffusion, b, mean, std, device, temperature=temp)["mpjpe"]
+                for d, b in per_dataset.items()}
         history.append({"step": step, "time": elapsed0 + time.time() - t0, "cpu": cpu0 + time.process_time() - c0,
-                        "val_mpjpe": m["mpjpe"],
+                        "val_mpjpe": m["mpjpe"], "val_temperature": temp,
                         "val_mpjre": m["mpjre"], "val_jitter": m["jitter"], "lr": opt.param_groups[0]["lr"],
                         **{f"val_mpjpe_{d}": v for d, v in each.items()}})
         tqdm.write(f"step {step} ({(elapsed0 + time.time() - t0) / 60:.1f} min): val MPJPE {m['mpjpe']:.2f} cm, "
+                   + (f"(temperature {temp:g}) " if temp != 1.0 else "") +
                    f"MPJRE {m['mpjre']:.2f} deg, jitter {m['jitter']:.1f}"
                    + "".join(f"; {d} {v:.2f} cm" for d, v in each.items()))
 
@@ -605,7 +611,8 @@ def main(argv: list[str] | None = None) -> int:
     validate()
     save_checkpoint(ckpt_path, model, ema, opt, step, mean, std, cfg, history)
     plot_history(history, out / "loss.png")
-    final, choice = pick_final_weights(model, ema, diffusion, metric_batches, mean, std, device)
+    final, choice = pick_final_weights(model, ema, diffusion, metric_batches, mean, std, device,
+                                       args.val_temperature)
     minutes = round(trained_seconds(history) / 60, 1)
     meta = {**run_meta(vars(args), datasets, step, minutes, choice, history), "device": device}
     path = save_weights(out / "final.safetensors", final, cfg, mean, std, meta)
@@ -613,21 +620,22 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def pick_final_weights(model, ema: EMA, diffusion: Diffusion, metric_batches, mean, std, device) -> tuple[torch.nn.Module, dict]:
-    """The raw or the EMA weights, whichever has the lower validation MPJPE (5-step sampler).
+def pick_final_weights(model, ema: EMA, diffusion: Diffusion, metric_batches, mean, std, device,
+                       temperature: float = 1.0) -> tuple[torch.nn.Module, dict]:
+    """The raw or the EMA weights, whichever has the lower validation MPJPE (5-step sampler at ``temperature``).
 
     EMA helps long runs; in a short CPU run a 0.999 EMA still averages in early, worse weights
     (measured: validation loss 0.145 EMA vs 0.104 raw after 2,478 steps).
     """
-    raw = window_metrics(model, diffusion, metric_batches, mean, std, device)["mpjpe"]
+    raw = window_metrics(model, diffusion, metric_batches, mean, std, device, temperature=temperature)["mpjpe"]
     final = build_denoiser(model.cfg)
     final.load_state_dict(ema.shadow)
     final.to(device)
-    smooth = window_metrics(final, diffusion, metric_batches, mean, std, device)["mpjpe"]
+    smooth = window_metrics(final, diffusion, metric_batches, mean, std, device, temperature=temperature)["mpjpe"]
     if raw < smooth:
         final.load_state_dict(model.state_dict())
     choice = {"weights": "raw" if raw < smooth else "ema", "val_mpjpe_raw": round(raw, 3),
-              "val_mpjpe_ema": round(smooth, 3)}
+              "val_mpjpe_ema": round(smooth, 3), "val_temperature": temperature}
     return final.cpu(), choice
 
 
@@ -669,7 +677,8 @@ def export_checkpoint(run_dir: str | Path, target: str | Path, dtype: torch.dtyp
     config_from_info({"config": cfg.to_dict()}, target)  # a setting out of range fails here, not when loaded
     batches = metric_windows(r.args["data"], read_splits("val", r.datasets), r.config.window,
                              r.args.get("val_windows", 128))
-    model, choice = pick_final_weights(r.model, r.ema, Diffusion(), batches, r.mean, r.std, "cpu")
+    model, choice = pick_final_weights(r.model, r.ema, Diffusion(), batches, r.mean, r.std, "cpu",
+                                       r.args.get("val_temperature", 1.0))
     minutes = round(trained_seconds(r.history) / 60, 1)
     meta = {**run_meta(r.args, r.datasets, r.step, minutes, choice, r.history),
             "stored_dtype": str(dtype).replace("torch.", "")}

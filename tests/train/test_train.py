@@ -131,8 +131,13 @@ def test_train_resume_export(tmp_path, samples_dir, monkeypatch, capsys):
         with pytest.raises(SystemExit):
             train.main(grown + ["--out", str(tmp_path / "chain_bad"), "--steps", "3", *bad])
     assert not (tmp_path / "chain_bad").exists()
-    assert train.main(grown + ["--out", str(tmp_path / "chain"), "--steps", "3", "--chain", "0.5"]) == 0
-    assert read_info(tmp_path / "chain" / "final.safetensors")["meta"]["segments"][-1]["recipe"]["chain"] == 0.5
+    capsys.readouterr()
+    assert train.main(grown + ["--out", str(tmp_path / "chain"), "--steps", "3", "--chain", "0.5",
+                               "--val-temperature", "0"]) == 0
+    chain_meta = read_info(tmp_path / "chain" / "final.safetensors")["meta"]
+    assert chain_meta["segments"][-1]["recipe"]["chain"] == 0.5
+    # ... its validation MPJPE and raw / EMA choice at the temperature the weights ship with, said so
+    assert "(temperature 0) MPJRE" in capsys.readouterr().out and chain_meta["val_temperature"] == 0.0
     # a model in the window frame trains, resumes and runs the same way; the frame is in its file
     out3 = tmp_path / "run3"
     canon = ["--config", "mmd_tiny", "--set", "canonical=true", "--data", str(cache), "--out", str(out3),
