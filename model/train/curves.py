@@ -15,12 +15,14 @@ import re
 from pathlib import Path
 
 THRESHOLDS_CM = (6.0, 5.0, 4.0)
-_LINE = re.compile(r"step (\d+) \(([\d.]+) min\): val MPJPE ([\d.]+) cm, MPJRE ([\d.]+) deg, jitter ([\d.]+)")
+_LINE = re.compile(r"step (\d+) \(([\d.]+) min\): val MPJPE ([\d.]+) cm, MPJRE ([\d.]+) deg, jitter ([\d.]+)"
+                   r"(?: \(temperature ([\d.]+)\))?")
 
 
 def read_curve(path: str | Path, label: str | None = None) -> list[dict]:
-    """[{step, minutes, mpjpe, mpjre, jitter}] from a run folder's checkpoint, a training log or, by its
-    label, an entry of an earlier summary json."""
+    """[{step, minutes, mpjpe, mpjre, jitter, temperature}] from a run folder's checkpoint, a training log or,
+    by its label, an entry of an earlier summary json (the sampler's temperature: 1 unless the run was given
+    another with --val-temperature)."""
     p = Path(path).expanduser()
     if p.suffix == ".json":
         entry = json.loads(p.read_text()).get(label or "")
@@ -31,10 +33,11 @@ def read_curve(path: str | Path, label: str | None = None) -> list[dict]:
         from .loop import checkpoint_meta
         history = json.loads(checkpoint_meta(p / "checkpoint.safetensors")["history"])
         return [{"step": h["step"], "minutes": h["time"] / 60, "mpjpe": h["val_mpjpe"], "mpjre": h["val_mpjre"],
-                 "jitter": h["val_jitter"]} for h in history if "val_mpjpe" in h]
+                 "jitter": h["val_jitter"], "temperature": h.get("val_temperature", 1.0)}
+                for h in history if "val_mpjpe" in h]
     text = p.read_text(errors="replace").replace("\r", "\n")
     return [{"step": int(m[1]), "minutes": float(m[2]), "mpjpe": float(m[3]), "mpjre": float(m[4]),
-             "jitter": float(m[5])} for m in _LINE.finditer(text)]
+             "jitter": float(m[5]), "temperature": float(m[6] or 1.0)} for m in _LINE.finditer(text)]
 
 
 def minutes_to(curve: list[dict], cm: float) -> float | None:

@@ -565,8 +565,8 @@ def main(argv: list[str] | None = None) -> int:
                         "val_mpjre": m["mpjre"], "val_jitter": m["jitter"], "lr": opt.param_groups[0]["lr"],
                         **{f"val_mpjpe_{d}": v for d, v in each.items()}})
         tqdm.write(f"step {step} ({(elapsed0 + time.time() - t0) / 60:.1f} min): val MPJPE {m['mpjpe']:.2f} cm, "
-                   + (f"(temperature {temp:g}) " if temp != 1.0 else "") +
                    f"MPJRE {m['mpjre']:.2f} deg, jitter {m['jitter']:.1f}"
+                   + (f" (temperature {temp:g})" if temp != 1.0 else "")
                    + "".join(f"; {d} {v:.2f} cm" for d, v in each.items()))
 
     running = None

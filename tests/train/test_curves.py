@@ -13,6 +13,10 @@ def test_minutes_to_each_threshold_from_a_log(tmp_path):
                    "step 300 (12.0 min): val MPJPE 4.90 cm, MPJRE 3.50 deg, jitter 5.0\n")
     c = curves.read_curve(log)
     assert [x["step"] for x in c] == [100, 200, 300] and c[1]["minutes"] == 8.5
+    assert {x["temperature"] for x in c} == {1.0}
+    cold = tmp_path / "cold.log"  # a --val-temperature 0 run's line says so
+    cold.write_text("step 400 (16.0 min): val MPJPE 3.90 cm, MPJRE 3.00 deg, jitter 5.0 (temperature 0); bandai2 3 cm\n")
+    assert curves.read_curve(cold)[0]["temperature"] == 0.0 and curves.read_curve(cold)[0]["mpjpe"] == 3.9
     assert (curves.minutes_to(c, 6.0), curves.minutes_to(c, 5.0), curves.minutes_to(c, 4.0)) == (8.5, 12.0, None)
     out = tmp_path / "tta.png"
     assert curves.main([f"A run={log}", "-o", str(out), "--json", str(tmp_path / "s.json")]) == 0
