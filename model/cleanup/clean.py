@@ -19,7 +19,8 @@ result) after, in this order:
    and never below it; two-bone IK on the leg (hip -> knee -> ankle, the knee a hinge as the elbow) reaches
    the ankle, the ankle turns to reach the toe; where the pinned ankle is out of the leg's reach, the
    heel lifts (the toe stays), held 0.2 s either side and eased over a 0.1 s Gaussian so it rises at
-   under 2 cm/s. The pin blends in over the 0.1 s before a contact and out over the 0.1 s after it. Out of contact the feet are only kept out of the floor.
+   under 2 cm/s. The pin blends in over the 0.1 s before a contact and out over the 0.1 s after it.
+   Out of contact the feet are only kept out of the floor.
 
 The floor is world z = ``floor`` (see calibrate.py). A foot joint's height above the floor with the
 foot flat is ``FLOOR_CLEARANCE`` (ankle 0.11 m, toe base 0.025 m, measured on the Bandai takes
