@@ -1,7 +1,8 @@
 """Left-right mirror of sparse tracking and of poses: reflection through the world XZ plane, left and right swapped.
 
 Why: a test-time average of the model's motion and the mirror of its motion for the mirrored tracking
-(Reconstructor.run(mirror=True)): two views of one recording whose errors partly cancel.
+(Reconstructor.run(mirror=True)): two views of one recording whose errors partly cancel; and a training
+augmentation (`mirror_window`): the same motion performed by the mirrored body.
 
 Two reflections are involved: the world's, M_w = diag(1, -1, 1) (y -> -y: in the window frame of
 body.canonical the head faces +X, so XZ is the body's sagittal plane and the frame is kept), and the
@@ -18,7 +19,7 @@ from __future__ import annotations
 
 import torch
 
-from . import skeleton
+from . import features, skeleton
 
 Tensor = torch.Tensor
 
@@ -59,3 +60,35 @@ def mirror_pose(pose6d: Tensor) -> Tensor:
     body = _signed(pose6d, skeleton.NUM_JOINTS, SIGN_BODY, JOINT_SWAP)
     root = _signed(pose6d[..., 0:6], 1, SIGN_GLOBAL, (0,))
     return torch.cat([root, body[..., 6:]], dim=-1)
+
+
+def mirror_window(sparse: Tensor, pose6d: Tensor, rest: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """A training pair mirrored so that its tracking is the tracking of its pose on `rest` (default: male).
+
+    (..., W, 54), (..., W, 132) -> the same shapes. `mirror_sparse` alone is exact only for a symmetric
+    skeleton; SMPL's rest joints are not (0.6-1.8 cm between a joint and its mirror image), so its
+    mirrored head and wrists sit where the mirrored pose does not put them. Here the positions get the
+    difference, computed by forward kinematics of both poses about the pelvis (the root's translation
+    mirrors exactly and cancels), and the position velocities its frame-to-frame change (frame 0 repeats
+    frame 1's, as `features.sparse_from_globals`). Rotations need nothing: a global rotation does not
+    depend on the bone lengths.
+    """
+    if rest is None:
+        rest = skeleton.rest_joints("male", dtype=pose6d.dtype)
+    pose_m = mirror_pose(pose6d)
+    idx = list(skeleton.SPARSE_JOINTS)
+
+    def about_pelvis(p6: Tensor) -> Tensor:  # (..., W, 3 devices, 3)
+        pos = skeleton.forward_kinematics(features.pose_from_6d(p6), None, rest)[0]
+        return pos[..., idx, :] - pos[..., :1, :]
+
+    flip = torch.tensor(SIGN_VEC, dtype=pose6d.dtype, device=pose6d.device)
+    delta = about_pelvis(pose_m) - (about_pelvis(pose6d) * flip)[..., list(DEVICE_SWAP), :]
+    delta = delta.flatten(-2)                                   # (..., W, 9)
+    vel = torch.zeros_like(delta)
+    if delta.shape[-2] > 1:
+        vel[..., 1:, :] = delta[..., 1:, :] - delta[..., :-1, :]
+        vel[..., 0, :] = vel[..., 1, :]
+    sparse_m = mirror_sparse(sparse)
+    sparse_m = torch.cat([sparse_m[..., :36], sparse_m[..., 36:45] + delta, sparse_m[..., 45:54] + vel], dim=-1)
+    return sparse_m, pose_m

@@ -38,7 +38,7 @@ from ..body import features
 from ..body import skeleton
 from ..body.motion import Motion
 from ..body.canonical import turn_windows
-from ..body.mirror import mirror_pose, mirror_sparse
+from ..body.mirror import mirror_window
 from ..body.tempo import retime_windows, window_positions
 from ..geom.rotations import yaw_matrix
 from ..mocap.io import iter_motion_files, load_motion
@@ -250,8 +250,8 @@ class WindowSampler:
     to one window, as inference pads a short recording (listed in `padded_short`). With `augment`, each window gets
     a random yaw about world Z in [0, 2 pi) and a random horizontal shift in [-shift_range,
     shift_range]^2 metres (see `body.canonical.turn_windows`), and with probability `mirror` it is first
-    mirrored left-right (`body.mirror`: the same motion performed by the mirrored body, so a model cannot
-    learn one handedness only). `shares` (e.g. {"bandai1": 0.33}) draws that fraction of the windows from
+    mirrored left-right (`body.mirror.mirror_window`: the same motion performed by the mirrored body, its
+    tracking exact on the male skeleton that retargeted takes use and training's FK assumes, so a model cannot learn one handedness only). `shares` (e.g. {"bandai1": 0.33}) draws that fraction of the windows from
     each named dataset, uniformly over its starts; datasets it does not name share the rest in proportion to
     their starts (a small dataset is otherwise seen as rarely as it is small: Bandai-1 is 7 % of the frames).
     `take_balance` B in [0, 1] spreads a dataset's windows over its takes in proportion to starts ** (1 - B):
@@ -385,7 +385,7 @@ class WindowSampler:
             sparse, pose = self._retime(first, sparse, pose)
         if self.augment and self.mirror > 0:  # (no draw when off: the stream of earlier runs is kept)
             flip = torch.rand(self.batch, generator=self.generator) < self.mirror
-            sparse[flip], pose[flip] = mirror_sparse(sparse[flip]), mirror_pose(pose[flip])
+            sparse[flip], pose[flip] = mirror_window(sparse[flip], pose[flip])  # male rest joints, as train.loop's FK
         if self.augment:
             yaw = yaw_matrix(torch.rand(self.batch, generator=self.generator) * (2 * math.pi))
             shift = torch.zeros(self.batch, 3)

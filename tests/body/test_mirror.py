@@ -49,3 +49,40 @@ def test_mirror_keeps_the_window_frame():
     # the canonical velocity channels (6D - identity) * fps map the same way as plain 6D
     again, _, _ = to_canonical(mirror.mirror_sparse(sp))
     torch.testing.assert_close(again, m, atol=1e-4, rtol=0)
+
+
+def _mirrored_motion(local, trans, rest):
+    """The mirrored performer's motion on `rest`: mirrored local rotations, the pelvis's path mirrored."""
+    pose = features.pose_to_6d(local).reshape(len(local), -1)
+    local_m = features.pose_from_6d(mirror.mirror_pose(pose))
+    trans_m = torch.tensor([1.0, -1.0, 1.0], dtype=torch.float64) * (rest[0] + trans) - rest[0]
+    return pose, local_m, trans_m
+
+
+def test_mirror_window_is_exact_on_the_asymmetric_skeleton():
+    local, trans = _motion(50, seed=5)
+    rest = skeleton.rest_joints("male", torch.float64)
+    pose, local_m, trans_m = _mirrored_motion(local, trans, rest)
+    sparse = features.sparse_from_motion(local, trans, rest)
+    want = features.sparse_from_motion(local_m, trans_m, rest)
+    got_sparse, got_pose = mirror.mirror_window(sparse[None], pose[None], rest)
+    torch.testing.assert_close(got_sparse[0], want, atol=1e-9, rtol=0)  # a whole take: frame 0 included
+    torch.testing.assert_close(got_pose[0], mirror.mirror_pose(pose), atol=0, rtol=0)
+    # what it corrects: mirror_sparse alone misplaces the head and wrists by the skeleton's asymmetry (cm)
+    naive = mirror.mirror_sparse(sparse)
+    miss = (naive[:, 36:45] - want[:, 36:45]).reshape(-1, 3, 3).norm(dim=-1)
+    assert 0.003 < float(miss.mean()) < 0.03
+
+
+def test_mirror_window_inside_a_take_and_in_float32():
+    local, trans = _motion(60, seed=6)
+    rest = skeleton.rest_joints("male", torch.float64)
+    pose, local_m, trans_m = _mirrored_motion(local, trans, rest)
+    sparse = features.sparse_from_motion(local, trans, rest)
+    want = features.sparse_from_motion(local_m, trans_m, rest)
+    windows = torch.stack([sparse[10:42], sparse[20:52]]).float(), torch.stack([pose[10:42], pose[20:52]]).float()
+    got, _ = mirror.mirror_window(*windows)  # default rest: male, float32
+    for w, start in enumerate((10, 20)):
+        ref = want[start:start + 32].float()
+        torch.testing.assert_close(got[w, 1:], ref[1:], atol=2e-5, rtol=0)  # frame 0's velocity is frame 1's
+        torch.testing.assert_close(got[w, 0, :45], ref[0, :45], atol=2e-5, rtol=0)

@@ -11,6 +11,7 @@ from model.body.canonical import turn_windows
 from model.geom.rotations import yaw_matrix
 from model.body import features
 from model.body import skeleton
+from model.body.mirror import mirror_window
 from model.mocap.io import load_motion
 
 TAKES = ("dataset-2_walk_normal_001", "dataset-2_run_active_001")
@@ -139,12 +140,16 @@ def test_mirror_augmentation_swaps_the_hands_of_the_chosen_windows(cache):
     plain = D.WindowSampler(out, list(TAKES), window=96, batch=16, seed=3, augment=True)
     off = D.WindowSampler(out, list(TAKES), window=96, batch=16, seed=3, augment=True, mirror=0.0)
     assert all(torch.equal(a, b) for a, b in zip(plain.sample(), off.sample()))  # off draws nothing extra
-    left, right = hand_distances(torch.stack([plain.sparse[i:i + 96] for i in plain.starts.tolist()]))
+    windows = torch.stack([plain.sparse[i:i + 96] for i in plain.starts.tolist()])
+    poses = torch.stack([plain.pose6d[i:i + 96] for i in plain.starts.tolist()])
+    left, right = hand_distances(windows)
+    mirrored = hand_distances(mirror_window(windows, poses)[0])  # the mirrored body's left hand: the right one
+    assert (mirrored[0] - right).abs().amax() < 0.05 and (mirrored[0] - right).abs().amax() > 1e-3
     for p, swapped in ((0.0, False), (1.0, True)):
         sp, _ = D.WindowSampler(out, list(TAKES), window=96, batch=16, seed=3, augment=True, mirror=p).sample()
         dl, dr = hand_distances(sp)
         for b in range(16):
-            want_l, want_r = (right, left) if swapped else (left, right)
+            want_l, want_r = mirrored if swapped else (left, right)
             hit = ((want_l - dl[b]).abs().amax(1) < 1e-4) & ((want_r - dr[b]).abs().amax(1) < 1e-4)
             assert hit.any(), (p, b)
     with pytest.raises(ValueError, match="mirror"):
