@@ -51,20 +51,18 @@ def test_mirror_keeps_the_window_frame():
     torch.testing.assert_close(again, m, atol=1e-4, rtol=0)
 
 
-def _mirrored_motion(local, trans, rest):
-    """The mirrored performer's motion on `rest`: mirrored local rotations, the pelvis's path mirrored."""
+def _take_and_its_mirror(n, seed):
+    """A random take on the male rest joints: (rest, pose (n, 132), sparse, the mirrored performer's sparse)."""
+    local, trans = _motion(n, seed)
+    rest = skeleton.rest_joints("male", torch.float64)
     pose = features.pose_to_6d(local).reshape(len(local), -1)
     local_m = features.pose_from_6d(mirror.mirror_pose(pose))
-    trans_m = torch.tensor([1.0, -1.0, 1.0], dtype=torch.float64) * (rest[0] + trans) - rest[0]
-    return pose, local_m, trans_m
+    trans_m = torch.tensor([1.0, -1.0, 1.0], dtype=torch.float64) * (rest[0] + trans) - rest[0]  # the pelvis's path
+    return rest, pose, features.sparse_from_motion(local, trans, rest), features.sparse_from_motion(local_m, trans_m, rest)
 
 
 def test_mirror_window_is_exact_on_the_asymmetric_skeleton():
-    local, trans = _motion(50, seed=5)
-    rest = skeleton.rest_joints("male", torch.float64)
-    pose, local_m, trans_m = _mirrored_motion(local, trans, rest)
-    sparse = features.sparse_from_motion(local, trans, rest)
-    want = features.sparse_from_motion(local_m, trans_m, rest)
+    rest, pose, sparse, want = _take_and_its_mirror(50, seed=5)
     got_sparse, got_pose = mirror.mirror_window(sparse[None], pose[None], rest)
     torch.testing.assert_close(got_sparse[0], want, atol=1e-9, rtol=0)  # a whole take: frame 0 included
     torch.testing.assert_close(got_pose[0], mirror.mirror_pose(pose), atol=0, rtol=0)
@@ -75,11 +73,7 @@ def test_mirror_window_is_exact_on_the_asymmetric_skeleton():
 
 
 def test_mirror_window_inside_a_take_and_in_float32():
-    local, trans = _motion(60, seed=6)
-    rest = skeleton.rest_joints("male", torch.float64)
-    pose, local_m, trans_m = _mirrored_motion(local, trans, rest)
-    sparse = features.sparse_from_motion(local, trans, rest)
-    want = features.sparse_from_motion(local_m, trans_m, rest)
+    _, pose, sparse, want = _take_and_its_mirror(60, seed=6)
     windows = torch.stack([sparse[10:42], sparse[20:52]]).float(), torch.stack([pose[10:42], pose[20:52]]).float()
     got, _ = mirror.mirror_window(*windows)  # default rest: male, float32
     for w, start in enumerate((10, 20)):
