@@ -251,7 +251,8 @@ class WindowSampler:
     a random yaw about world Z in [0, 2 pi) and a random horizontal shift in [-shift_range,
     shift_range]^2 metres (see `body.canonical.turn_windows`), and with probability `mirror` it is first
     mirrored left-right (`body.mirror.mirror_window`: the same motion performed by the mirrored body, its
-    tracking exact on the male skeleton that retargeted takes use and training's FK assumes, so a model cannot learn one handedness only). `shares` (e.g. {"bandai1": 0.33}) draws that fraction of the windows from
+    tracking exact on the male skeleton that retargeted takes use and training's FK assumes, so a model
+    cannot learn one handedness only). `shares` (e.g. {"bandai1": 0.33}) draws that fraction of the windows from
     each named dataset, uniformly over its starts; datasets it does not name share the rest in proportion to
     their starts (a small dataset is otherwise seen as rarely as it is small: Bandai-1 is 7 % of the frames).
     `take_balance` B in [0, 1] spreads a dataset's windows over its takes in proportion to starts ** (1 - B):
