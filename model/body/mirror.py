@@ -78,13 +78,11 @@ def mirror_window(sparse: Tensor, pose6d: Tensor, rest: Tensor | None = None) ->
     pose_m = mirror_pose(pose6d)
     idx = list(skeleton.SPARSE_JOINTS)
 
-    def about_pelvis(p6: Tensor) -> Tensor:  # (..., W, 3 devices, 3)
+    def about_pelvis(p6: Tensor) -> Tensor:  # (..., W, 9): head, left wrist, right wrist
         pos = skeleton.forward_kinematics(features.pose_from_6d(p6), None, rest)[0]
-        return pos[..., idx, :] - pos[..., :1, :]
+        return (pos[..., idx, :] - pos[..., :1, :]).flatten(-2)
 
-    flip = torch.tensor(SIGN_VEC, dtype=pose6d.dtype, device=pose6d.device)
-    delta = about_pelvis(pose_m) - (about_pelvis(pose6d) * flip)[..., list(DEVICE_SWAP), :]
-    delta = delta.flatten(-2)                                   # (..., W, 9)
+    delta = about_pelvis(pose_m) - _signed(about_pelvis(pose6d), 3, SIGN_VEC, DEVICE_SWAP)
     vel = torch.zeros_like(delta)
     if delta.shape[-2] > 1:
         vel[..., 1:, :] = delta[..., 1:, :] - delta[..., :-1, :]
