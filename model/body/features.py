@@ -24,21 +24,29 @@ SPARSE_DIM = 54
 POSE_DIM = skeleton.NUM_JOINTS * 6
 
 
+def position_velocity(pos: Tensor, dim: int = 0) -> Tensor:
+    """p(t) - p(t-1) along the frame axis `dim`, the input's convention: frame 0 repeats frame 1's, a single
+    frame gets zero. Same shape as `pos`."""
+    pos = pos.movedim(dim, 0)
+    vel = torch.zeros_like(pos)
+    if pos.shape[0] > 1:
+        vel[1:] = pos[1:] - pos[:-1]
+        vel[0] = vel[1]
+    return vel.movedim(0, dim)
+
+
 def sparse_from_globals(g_rot: Tensor, g_pos: Tensor) -> Tensor:
     """Global rotations (N, 3, 3, 3) and positions (N, 3, 3) of head/lwrist/rwrist -> (N, 54)."""
     n = g_rot.shape[0]
     if n == 0:
         raise ValueError("sparse features need at least one frame")
     rot_vel = torch.empty_like(g_rot)
-    pos_vel = torch.empty_like(g_pos)
     if n > 1:
         rot_vel[1:] = g_rot[:-1].transpose(-1, -2) @ g_rot[1:]
-        pos_vel[1:] = g_pos[1:] - g_pos[:-1]
         rot_vel[0] = rot_vel[1]
-        pos_vel[0] = pos_vel[1]
     else:
         rot_vel[0] = torch.eye(3, dtype=g_rot.dtype)
-        pos_vel[0] = 0
+    pos_vel = position_velocity(g_pos)
     return torch.cat(
         [
             matrix_to_6d(g_rot).reshape(n, 18),

@@ -69,9 +69,9 @@ def mirror_window(sparse: Tensor, pose6d: Tensor, rest: Tensor | None = None) ->
     skeleton; SMPL's rest joints are not (0.6-1.8 cm between a joint and its mirror image), so its
     mirrored head and wrists sit where the mirrored pose does not put them. Here the positions get the
     difference, computed by forward kinematics of both poses about the pelvis (the root's translation
-    mirrors exactly and cancels), and the position velocities its frame-to-frame change (frame 0 repeats
-    frame 1's, as `features.sparse_from_globals`). Rotations need nothing: a global rotation does not
-    depend on the bone lengths.
+    mirrors exactly and cancels), and the position velocities its frame-to-frame change
+    (`features.position_velocity`). Rotations need nothing: a global rotation does not depend on the
+    bone lengths.
     """
     if rest is None:
         rest = skeleton.rest_joints("male", dtype=pose6d.dtype)
@@ -83,10 +83,7 @@ def mirror_window(sparse: Tensor, pose6d: Tensor, rest: Tensor | None = None) ->
         return (pos[..., idx, :] - pos[..., :1, :]).flatten(-2)
 
     delta = about_pelvis(pose_m) - _signed(about_pelvis(pose6d), 3, SIGN_VEC, DEVICE_SWAP)
-    vel = torch.zeros_like(delta)
-    if delta.shape[-2] > 1:
-        vel[..., 1:, :] = delta[..., 1:, :] - delta[..., :-1, :]
-        vel[..., 0, :] = vel[..., 1, :]
+    vel = features.position_velocity(delta, dim=-2)
     sparse_m = mirror_sparse(sparse)
     sparse_m = torch.cat([sparse_m[..., :36], sparse_m[..., 36:45] + delta, sparse_m[..., 45:54] + vel], dim=-1)
     return sparse_m, pose_m
