@@ -8,7 +8,7 @@ The same conventions as model/rotations.py (the torch version the network uses):
   means R = Rz(a0) @ Rx(a1) @ Ry(a2) with a_i = angles[..., i];
 - every function takes any leading batch shape.
 
-Numpy only: model/tracking/formats.py, model/tracking/recording.py and model/mocap/bvh.py import this,
+Numpy only: model/tracking/formats/, model/tracking/recording.py and model/mocap/bvh.py import this,
 and the first two must import inside Blender where torch may be missing.
 """
 from __future__ import annotations

@@ -194,8 +194,11 @@ def test_project_to_rotation_nearest_proper_rotation_and_residual():
 
 
 def test_callers_use_the_one_implementation():
-    for name in ("matrix_to_euler", "matrix_to_quat", "quat_to_matrix"):
-        assert getattr(tf, name) is getattr(N, name)
+    from model.tracking.formats import bvh as TFB, jsonl as TFJ
+    assert tf.matrix_to_euler is N.matrix_to_euler
+    for mod in (TFB, TFJ):  # the format modules that turn matrices and quaternions into each other
+        for name in ("matrix_to_quat", "quat_to_matrix"):
+            assert getattr(mod, name) is getattr(N, name)
     for name in ("axis_rotation", "matrix_to_quat", "quat_to_matrix", "project_to_rotation"):
         assert getattr(TR, name) is getattr(N, name)
     from model.body import mesh as ME
