@@ -199,8 +199,11 @@ def test_callers_use_the_one_implementation():
     for mod in (TFB, TFJ):  # the format modules that turn matrices and quaternions into each other
         for name in ("matrix_to_quat", "quat_to_matrix"):
             assert getattr(mod, name) is getattr(N, name)
-    for name in ("axis_rotation", "matrix_to_quat", "quat_to_matrix", "project_to_rotation"):
-        assert getattr(TR, name) is getattr(N, name)
+    from model.tracking import offsets as TO, screen as TS, world as TW
+    for mod, names in ((TR, ("matrix_to_quat", "project_to_rotation")), (TW, ("matrix_to_quat", "quat_to_matrix")),
+                       (TO, ("axis_rotation",)), (TS, ("matrix_to_quat", "quat_to_matrix"))):
+        for name in names:  # each tracking module that converts rotations uses the numpy ones
+            assert getattr(mod, name) is getattr(N, name)
     from model.body import mesh as ME
     from model.eval import baselines as BL
     from model.mocap import retarget as RT

@@ -12,6 +12,7 @@ import torch
 from model.errors import InputError
 from model.geom import rotations as R
 from model.body import skeleton
+from model.tracking import offsets as OF
 from model.tracking import recording as T
 from model.geom.rotations_np import axis_rotation, matrix_to_quat
 from model.tracking import formats as tf
@@ -508,11 +509,11 @@ def test_calibrate_from_tpose_recovers_joints():
 
     def rand_off(head: bool) -> np.ndarray:
         if head:  # HMD pitched on the face (the heading is taken from its forward axis)
-            rot = T._HEAD_AXES @ axis_rotation("x", 8.0)
+            rot = OF._HEAD_AXES @ axis_rotation("x", 8.0)
         else:
             aa = torch.from_numpy(rng.normal(size=3))
             rot = R.axis_angle_to_matrix(aa).numpy()
-        return T._transform(rot, rng.normal(scale=0.06, size=3))
+        return OF._transform(rot, rng.normal(scale=0.06, size=3))
 
     true_off = [rand_off(True), rand_off(False), rand_off(False)]
     devices = [m @ np.linalg.inv(o) for m, o in zip(joints, true_off)]
