@@ -104,7 +104,8 @@ def offset_preset(name: str) -> Offsets:
     raise OptionError(f"offsets must be one of {tuple(OFFSET_PRESETS)}, an Offsets or a dict, got {name!r}")
 
 
-def _as_offsets(offsets: str | Offsets | Mapping[str, Any]) -> Offsets:
+def as_offsets(offsets: str | Offsets | Mapping[str, Any]) -> Offsets:
+    """A preset name, an ``Offsets`` or its dict form (``Offsets.to_dict``) -> ``Offsets``."""
     if isinstance(offsets, Offsets):
         return offsets
     if isinstance(offsets, str):
@@ -112,7 +113,8 @@ def _as_offsets(offsets: str | Offsets | Mapping[str, Any]) -> Offsets:
     return Offsets.from_dict(offsets)
 
 
-def _inv(t: np.ndarray) -> np.ndarray:
+def invert_transform(t: np.ndarray) -> np.ndarray:
+    """The inverse of a rigid (4, 4) transform."""
     out = np.eye(4)
     out[:3, :3] = t[:3, :3].T
     out[:3, 3] = -t[:3, :3].T @ t[:3, 3]
@@ -172,7 +174,7 @@ def calibrate_from_tpose(tracking_raw: Tracking, frame: int, *, rest_layout: np.
         t[:3, :3] = root
         t[:3, 3] = head_pos + root @ (rest_layout[i] - rest_layout[0])
         targets[d] = t
-    offs = {d: _inv(tracking_raw.device(d)[frame]) @ targets[d] for d in DEVICES}
+    offs = {d: invert_transform(tracking_raw.device(d)[frame]) @ targets[d] for d in DEVICES}
     return Offsets(offs["head"], offs["left"], offs["right"], name=f"tpose@{frame}", notes=notes)
 
 

@@ -77,7 +77,7 @@ from ..errors import OptionError, TrackingFormatError
 from .formats import DEVICES, RawDevice, RawRecording
 from .world import (CONVENTIONS, UNITS, TIME_UNITS, FORMATS, convention_basis, Tracking, apply_offsets,
                     remove_offsets, resample_tracking)
-from .offsets import Offsets, OFFSET_PRESETS, offset_preset, _as_offsets, _inv, calibrate_from_tpose
+from .offsets import Offsets, OFFSET_PRESETS, offset_preset, as_offsets, invert_transform, calibrate_from_tpose
 from .screen import from_raw
 
 __all__ = [
@@ -198,11 +198,11 @@ def write_tracking(tracking: Tracking, path: str | Path, fmt: str = "csv", *, co
     if units not in UNITS:
         raise OptionError(f"units must be one of {tuple(UNITS)}, got {units!r}")
     tr = resample_tracking(tracking, rate_hz) if rate_hz else tracking
-    off = _as_offsets(offsets)
+    off = as_offsets(offsets)
     c, k = convention_basis(convention)
     poses = {}
     for d in DEVICES:
-        m = tr.device(d) @ _inv(getattr(off, d))
+        m = tr.device(d) @ invert_transform(getattr(off, d))
         r = c.T @ m[:, :3, :3] @ k.T
         p = (m[:, :3, 3] @ c) / UNITS[units]
         poses[d] = (p, matrix_to_quat(r))

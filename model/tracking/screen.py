@@ -13,8 +13,8 @@ from ..geom.resample import check_duration, check_rate, output_times, sample_tra
 from ..geom.rotations_np import matrix_to_quat, quat_to_matrix
 from ..errors import OptionError, TrackingFormatError
 from .formats import DEVICES, RawDevice, RawRecording
-from .world import CONVENTIONS, UNITS, TIME_UNITS, _GRID_TOL_FRAMES, convention_basis, Tracking, _to_matrix
-from .offsets import Offsets, OFFSET_PRESETS, offset_preset, _as_offsets, calibrate_from_tpose
+from .world import CONVENTIONS, UNITS, TIME_UNITS, GRID_TOL_FRAMES, convention_basis, Tracking, pose_matrix
+from .offsets import Offsets, OFFSET_PRESETS, offset_preset, as_offsets, calibrate_from_tpose
 
 
 @dataclass
@@ -388,7 +388,7 @@ def _assemble(path: str, cleaned: dict[str, _Clean], convention: str, scale: flo
         if early > max_gap_s:
             warnings.append(f"{d}: no valid tracking during the last {early:.3f} s of the file (from file time "
                             f"{t[-1] + file_t0:.3f} s); the result ends there")
-    grid = t0 + output_times(0.0, t1 - t0, fps, tol=_GRID_TOL_FRAMES / fps)
+    grid = t0 + output_times(0.0, t1 - t0, fps, tol=GRID_TOL_FRAMES / fps)
     if len(grid) < 2:
         raise TrackingFormatError(path=path, message=f"fewer than 2 frames at {fps:g} fps in the {t1 - t0:.4f} s where all devices are tracked")
     c, k = convention_basis(convention)
@@ -399,7 +399,7 @@ def _assemble(path: str, cleaned: dict[str, _Clean], convention: str, scale: flo
         out = np.empty((len(grid), 4, 4))
         for a in range(0, len(grid), _CHUNK):
             qq, pp = sample_tracks(cl.t, grid[a:a + _CHUNK], q, p)
-            out[a:a + _CHUNK] = _to_matrix(pp, qq)
+            out[a:a + _CHUNK] = pose_matrix(pp, qq)
         mats[d] = out
         del p, q, cl
         if consume:
@@ -472,7 +472,7 @@ def from_raw(rec: RawRecording, *, convention: str, units: str, time_units: str,
     if isinstance(offsets, str) and offsets == "auto":
         off = _auto_offsets(rec, _for_detection(cleaned), convention, scale, info, warnings)
     else:
-        off = _as_offsets(offsets)
+        off = as_offsets(offsets)
         info["offsets_how"] = "given"
     if rec.meta.get("offsets") and rec.meta["offsets"] != off.name:
         warnings.append(f"the file says its poses were written with offsets {rec.meta['offsets']!r}, "

@@ -13,7 +13,7 @@ from ..geom.resample import output_times, sample_tracks
 from ..geom.rotations_np import matrix_to_quat, quat_to_matrix
 from ..errors import OptionError, TrackingFormatError
 from .formats import DEVICES
-from .offsets import Offsets, _as_offsets, _inv
+from .offsets import Offsets, as_offsets, invert_transform
 
 if TYPE_CHECKING:  # pragma: no cover
     import torch
@@ -25,7 +25,7 @@ TIME_UNITS: dict[str, float] = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
 FORMATS: tuple[str, ...] = ("csv", "tsv", "csv_long", "jsonl", "jsonl_openvr", "bvh")
 
 # resampled grids take a time within this many frames past the last sample as still inside
-_GRID_TOL_FRAMES = 1e-3
+GRID_TOL_FRAMES = 1e-3
 
 
 def convention_basis(convention: str) -> tuple[np.ndarray, np.ndarray]:
@@ -92,7 +92,7 @@ class Tracking:
 
 def apply_offsets(tracking: Tracking, offsets: str | Offsets | Mapping[str, Any]) -> Tracking:
     """Right-multiply each device's transforms by its offset (device poses -> joint poses)."""
-    off = _as_offsets(offsets)
+    off = as_offsets(offsets)
     return replace(tracking, head=tracking.head @ off.head, left=tracking.left @ off.left,
                    right=tracking.right @ off.right, warnings=list(tracking.warnings),
                    info={**tracking.info, "offsets": off.name})
@@ -105,13 +105,15 @@ def remove_offsets(tracking: Tracking, offsets: str | Offsets | Mapping[str, Any
         if "offsets_matrices" not in tracking.info:
             raise OptionError(f"{tracking.source or 'tracking'}: no offsets recorded; pass them")
         offsets = tracking.info["offsets_matrices"]
-    off = _as_offsets(offsets)
-    return replace(tracking, head=tracking.head @ _inv(off.head), left=tracking.left @ _inv(off.left),
-                   right=tracking.right @ _inv(off.right), warnings=list(tracking.warnings),
+    off = as_offsets(offsets)
+    return replace(tracking, head=tracking.head @ invert_transform(off.head),
+                   left=tracking.left @ invert_transform(off.left), right=tracking.right @ invert_transform(off.right),
+                   warnings=list(tracking.warnings),
                    info={**tracking.info, "offsets": "none"})
 
 
-def _to_matrix(pos: np.ndarray, quat: np.ndarray) -> np.ndarray:
+def pose_matrix(pos: np.ndarray, quat: np.ndarray) -> np.ndarray:
+    """(..., 3) positions and (..., 4) wxyz quaternions -> (..., 4, 4) transforms."""
     out = np.zeros(pos.shape[:-1] + (4, 4))
     out[..., :3, :3] = quat_to_matrix(quat)
     out[..., :3, 3] = pos
@@ -123,10 +125,10 @@ def resample_tracking(tracking: Tracking, fps: float) -> Tracking:
     """Resample to ``fps`` (linear positions, slerp rotations) over the same time span."""
     if abs(fps - tracking.fps) < 1e-9:
         return tracking
-    grid = output_times(0.0, float(tracking.times[-1]), fps, tol=_GRID_TOL_FRAMES / fps)
+    grid = output_times(0.0, float(tracking.times[-1]), fps, tol=GRID_TOL_FRAMES / fps)
     out = {}
     for d in DEVICES:
         m = tracking.device(d)
         q, p = sample_tracks(tracking.times, grid, matrix_to_quat(m[:, :3, :3]), m[:, :3, 3])
-        out[d] = _to_matrix(p, q)
+        out[d] = pose_matrix(p, q)
     return replace(tracking, times=grid, fps=float(fps), warnings=list(tracking.warnings), info=dict(tracking.info), **out)
