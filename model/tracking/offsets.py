@@ -1,12 +1,12 @@
-"""Device -> joint offsets (``T_joint = T_device @ T_offset``): the presets, per-user T-pose calibration and
-their JSON files."""
+"""Device -> joint offsets (``T_joint = T_device @ T_offset``): the presets, putting them on and taking them off a
+``Tracking``, per-user T-pose calibration and their JSON files."""
 from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -14,9 +14,7 @@ from ..geom.frames import Y_UP_TO_Z_UP
 from ..geom.rotations_np import axis_rotation
 from ..errors import OptionError
 from .formats import DEVICES
-
-if TYPE_CHECKING:  # pragma: no cover: world imports this module
-    from .world import Tracking
+from .world import Tracking
 
 
 @dataclass
@@ -119,6 +117,28 @@ def invert_transform(t: np.ndarray) -> np.ndarray:
     out[:3, :3] = t[:3, :3].T
     out[:3, 3] = -t[:3, :3].T @ t[:3, 3]
     return out
+
+
+def apply_offsets(tracking: Tracking, offsets: str | Offsets | Mapping[str, Any]) -> Tracking:
+    """Right-multiply each device's transforms by its offset (device poses -> joint poses)."""
+    off = as_offsets(offsets)
+    return replace(tracking, head=tracking.head @ off.head, left=tracking.left @ off.left,
+                   right=tracking.right @ off.right, warnings=list(tracking.warnings),
+                   info={**tracking.info, "offsets": off.name})
+
+
+def remove_offsets(tracking: Tracking, offsets: str | Offsets | Mapping[str, Any] | None = None) -> Tracking:
+    """Joint poses back to device poses: the inverse of ``apply_offsets`` (default: the offsets the
+    tracking was loaded with, ``info["offsets_matrices"]``, e.g. after offsets="auto")."""
+    if offsets is None:
+        if "offsets_matrices" not in tracking.info:
+            raise OptionError(f"{tracking.source or 'tracking'}: no offsets recorded; pass them")
+        offsets = tracking.info["offsets_matrices"]
+    off = as_offsets(offsets)
+    return replace(tracking, head=tracking.head @ invert_transform(off.head),
+                   left=tracking.left @ invert_transform(off.left), right=tracking.right @ invert_transform(off.right),
+                   warnings=list(tracking.warnings),
+                   info={**tracking.info, "offsets": "none"})
 
 
 def calibrate_from_tpose(tracking_raw: Tracking, frame: int, *, rest_layout: np.ndarray | None = None,

@@ -75,9 +75,10 @@ from ..mocap.bvh import write_bvh
 from ..geom.rotations_np import matrix_to_quat, project_to_rotation
 from ..errors import OptionError, TrackingFormatError
 from .formats import DEVICES, RawDevice, RawRecording
-from .world import (CONVENTIONS, UNITS, TIME_UNITS, FORMATS, convention_basis, Tracking, apply_offsets,
-                    remove_offsets, resample_tracking)
-from .offsets import Offsets, OFFSET_PRESETS, offset_preset, as_offsets, invert_transform, calibrate_from_tpose
+from .world import (CONVENTIONS, UNITS, TIME_UNITS, FORMATS, convention_basis, Tracking,
+                    resample_tracking)
+from .offsets import (Offsets, OFFSET_PRESETS, apply_offsets, as_offsets, calibrate_from_tpose, invert_transform,
+                      offset_preset, remove_offsets)
 from .screen import from_raw
 
 __all__ = [

@@ -1,10 +1,9 @@
 """The joint tracks a recording becomes (``Tracking``: head and wrist world transforms, Blender world, Z-up,
-metres, uniformly sampled), the file conventions' bases into that world, and offsets / resampling of a
-``Tracking``."""
+metres, uniformly sampled), the file conventions' bases into that world, and resampling of a ``Tracking``."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, Any, Mapping
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -13,7 +12,6 @@ from ..geom.resample import output_times, sample_tracks
 from ..geom.rotations_np import matrix_to_quat, quat_to_matrix
 from ..errors import OptionError, TrackingFormatError
 from .formats import DEVICES
-from .offsets import Offsets, as_offsets, invert_transform
 
 if TYPE_CHECKING:  # pragma: no cover
     import torch
@@ -88,28 +86,6 @@ class Tracking:
         g_rot = torch.from_numpy(np.ascontiguousarray(mats[:, :, :3, :3]))
         g_pos = torch.from_numpy(np.ascontiguousarray(mats[:, :, :3, 3]))
         return sparse_from_globals(g_rot, g_pos).to(dtype or torch.float32)
-
-
-def apply_offsets(tracking: Tracking, offsets: str | Offsets | Mapping[str, Any]) -> Tracking:
-    """Right-multiply each device's transforms by its offset (device poses -> joint poses)."""
-    off = as_offsets(offsets)
-    return replace(tracking, head=tracking.head @ off.head, left=tracking.left @ off.left,
-                   right=tracking.right @ off.right, warnings=list(tracking.warnings),
-                   info={**tracking.info, "offsets": off.name})
-
-
-def remove_offsets(tracking: Tracking, offsets: str | Offsets | Mapping[str, Any] | None = None) -> Tracking:
-    """Joint poses back to device poses: the inverse of ``apply_offsets`` (default: the offsets the
-    tracking was loaded with, ``info["offsets_matrices"]``, e.g. after offsets="auto")."""
-    if offsets is None:
-        if "offsets_matrices" not in tracking.info:
-            raise OptionError(f"{tracking.source or 'tracking'}: no offsets recorded; pass them")
-        offsets = tracking.info["offsets_matrices"]
-    off = as_offsets(offsets)
-    return replace(tracking, head=tracking.head @ invert_transform(off.head),
-                   left=tracking.left @ invert_transform(off.left), right=tracking.right @ invert_transform(off.right),
-                   warnings=list(tracking.warnings),
-                   info={**tracking.info, "offsets": "none"})
 
 
 def pose_matrix(pos: np.ndarray, quat: np.ndarray) -> np.ndarray:
