@@ -121,9 +121,9 @@ def rewrite(text: str, note: ShipNote, results: dict[tuple[str, bool], dict], *,
             new, old, tta_seen = tta_row(note), line.replace(old_mark, f"— shipped at the end of session {note.prev}"), tta_seen + 1
         elif line.startswith("|") and BUNDLED in line:
             old = line.replace(BUNDLED, "")
-            label = next((lab for _, lab in DATASETS if line.startswith(f"| {lab}, MMD")), None)
-            if label is not None:
-                ds = next(d for d, lab in DATASETS if lab == label)
+            found = next(((d, lab) for d, lab in DATASETS if line.startswith(f"| {lab}, MMD")), None)
+            if found is not None:
+                ds, label = found
                 new = clean_row(results[(ds, True)], label, note)
                 clean_seen.add(ds)
             else:
